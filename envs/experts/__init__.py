@@ -1,0 +1,2 @@
+"""Scripted closed-loop experts (need the simulators)."""
+__all__ = []

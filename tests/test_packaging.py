@@ -1,0 +1,28 @@
+"""The package layout contract: mapped folders are installed, every package is listed."""
+import pathlib
+import tomllib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _declared():
+    return set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+
+
+def test_every_package_folder_is_declared():
+    mapping = {"torchrl_skills": "torchrl_skills", "envs": "torchrl_skills.envs", "recipes": "torchrl_skills.recipes"}
+    found = set()
+    for top, name in mapping.items():
+        for init in (ROOT / top).rglob("__init__.py"):
+            rel = init.parent.relative_to(ROOT / top).parts
+            found.add(".".join((name,) + rel))
+    missing = found - _declared()
+    assert not missing, f"add these to [tool.setuptools] packages in pyproject.toml: {sorted(missing)}"
+
+
+def test_mapped_packages_import():
+    import torchrl_skills.envs
+    import torchrl_skills.recipes.cli as cli
+
+    assert pathlib.Path(torchrl_skills.envs.__file__).parent.name == "envs"
+    assert "collect-demos" in cli.JOBS

@@ -1,0 +1,4 @@
+"""LossModules, one method per file."""
+__all__ = []
+# --- paper A ---
+# --- paper B ---

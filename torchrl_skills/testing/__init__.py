@@ -1,0 +1,2 @@
+"""Tiny synthetic data and networks for tests (no simulator needed)."""
+__all__ = []
