@@ -1,0 +1,18 @@
+import pytest
+
+from torchrl_skills.recipes import cli
+
+
+def test_unknown_job_lists_jobs():
+    with pytest.raises(ValueError, match=r"unknown job 'nope'.*collect-demos"):
+        cli.load_job("nope")
+
+
+def test_cli_rejects_unknown_job(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["nope"])
+    assert "valid jobs" in capsys.readouterr().err
+
+
+def test_list_runs(capsys):
+    assert cli.main(["list"]) == 0
