@@ -1,4 +1,17 @@
 """Rollouts with any TorchRL env and policy, success tables, T-CV / S-CV, figures, checkpoint selection."""
 __all__ = []
 # --- rollouts and paper A metrics ---
+from torchrl_skills.evaluation.metrics import (  # noqa: E402
+    ResultsTable, SuccessRecord, coefficient_of_variation, mean_success, s_cv, segment_statistics, skill_segments, t_cv,
+)
+from torchrl_skills.evaluation.plots import plot_skill_segmentation, plot_success_curve  # noqa: E402
+from torchrl_skills.evaluation.rollout import (  # noqa: E402
+    RolloutResult, frames_to_uint8_hwc, rollout_episodes, write_gif, write_png_strip,
+)
+
+__all__ += [
+    "ResultsTable", "SuccessRecord", "coefficient_of_variation", "mean_success", "s_cv", "t_cv",
+    "segment_statistics", "skill_segments", "plot_skill_segmentation", "plot_success_curve",
+    "RolloutResult", "frames_to_uint8_hwc", "rollout_episodes", "write_gif", "write_png_strip",
+]
 # --- paper B selection ---

@@ -1,0 +1,173 @@
+"""Paper A's figures as PNGs (matplotlib, Agg backend): success-vs-epoch curves and skill segmentations.
+
+* :func:`plot_success_curve` — Figure 1: success rate against finetuning epoch, one line per method (mean over
+  tasks and seeds) with a band of ±1 std across seeds.
+* :func:`plot_skill_segmentation` — Figure 2: per demo, a coloured band of the skill index (argmax q(k_t)) over
+  time, with the skill integer written on each segment and, optionally, the frames where the skill changes above.
+
+Reference:
+    Gupta et al., "Learning Parameterized Skills from Demonstrations", NeurIPS 2025, Figures 1 and 2.
+
+Examples:
+    >>> import tempfile, os
+    >>> d = tempfile.mkdtemp()
+    >>> p = plot_skill_segmentation([[0, 0, 2, 2, 1]], os.path.join(d, "seg.png"), num_skills=3)
+    >>> p.name
+    'seg.png'
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from torchrl_skills.evaluation.metrics import ResultsTable, skill_segments
+
+__all__ = ["plot_success_curve", "plot_skill_segmentation"]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    fig.savefig(tmp, dpi=120, bbox_inches="tight", format=path.suffix.lstrip(".") or "png")
+    os.replace(tmp, path)
+    return path
+
+
+def plot_success_curve(
+    results: ResultsTable | Mapping[str, Mapping[int, Mapping[int, float]]],
+    path: str | os.PathLike,
+    *,
+    methods: Sequence[str] | None = None,
+    title: str = "Success rate vs finetuning epoch",
+) -> Path:
+    """Figure 1: success against finetuning epoch, mean over tasks and seeds, shaded ±1 std across seeds.
+
+    Args:
+        results: a :class:`ResultsTable`, or ``{method: {epoch: {seed: success averaged over tasks}}}``.
+        path: the PNG to write.
+
+    Keyword Args:
+        methods: which methods to draw (default: all).
+        title: the axes title.
+
+    Returns:
+        The written path.
+    """
+    if isinstance(results, ResultsTable):
+        names = methods or results.methods()
+        curves = {m: results.curve(m) for m in names}
+    else:
+        names = methods or list(results)
+        curves = {m: results[m] for m in names}
+    if not curves:
+        raise ValueError("plot_success_curve: nothing to plot (no methods)")
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for m in names:
+        curve = curves[m]
+        epochs = sorted(curve)
+        if not epochs:
+            continue
+        means = np.array([np.mean(list(curve[e].values())) for e in epochs])
+        stds = np.array([np.std(list(curve[e].values())) for e in epochs])
+        ax.plot(epochs, means, marker="o", ms=3, label=m)
+        ax.fill_between(epochs, np.clip(means - stds, 0, 1), np.clip(means + stds, 0, 1), alpha=0.2)
+    ax.set_xlabel("finetuning epoch")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    try:
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def plot_skill_segmentation(
+    sequences: Sequence[Sequence[int]],
+    path: str | os.PathLike,
+    *,
+    frames: Sequence[np.ndarray] | None = None,
+    titles: Sequence[str] | None = None,
+    num_skills: int | None = None,
+    max_frames: int = 6,
+) -> Path:
+    """Figure 2: one coloured band of skill indices over time per demo, optionally with change-point frames.
+
+    Args:
+        sequences: per demo, the skill index at each valid step (e.g. argmax of q(k_t)).
+        path: the PNG to write.
+
+    Keyword Args:
+        frames: per demo, uint8 [T, H, W, C] (or [T, C, H, W]) frames; the ones where the skill changes (at most
+            ``max_frames``, evenly thinned) are drawn above the band.
+        titles: per demo, a title (e.g. the task name).
+        num_skills: K, so colours are stable across figures (default: largest index + 1).
+        max_frames: most frames drawn per demo.
+
+    Returns:
+        The written path.
+
+    Raises:
+        ValueError: no sequences, or ``frames`` / ``titles`` of another length.
+    """
+    seqs = [np.asarray(s.tolist() if hasattr(s, "tolist") else s, dtype=np.int64) for s in sequences]
+    if not seqs:
+        raise ValueError("plot_skill_segmentation needs at least one sequence")
+    for name, other in (("frames", frames), ("titles", titles)):
+        if other is not None and len(other) != len(seqs):
+            raise ValueError(f"plot_skill_segmentation: {len(seqs)} sequences but {len(other)} {name}")
+    k = num_skills if num_skills is not None else int(max(s.max() for s in seqs if s.size)) + 1
+    plt = _pyplot()
+    cmap = plt.get_cmap("tab20" if k > 10 else "tab10")
+    with_frames = frames is not None
+    rows = len(seqs) * (2 if with_frames else 1)
+    ratios = ([2.2, 0.6] if with_frames else [0.6]) * len(seqs)
+    fig, axes = plt.subplots(rows, 1, figsize=(8, sum(ratios) * 1.1 + 0.3), gridspec_kw={"height_ratios": ratios}, squeeze=False)
+    axes = axes[:, 0]
+    from torchrl_skills.evaluation.rollout import frames_to_uint8_hwc
+
+    for i, seq in enumerate(seqs):
+        band_ax = axes[2 * i + 1] if with_frames else axes[i]
+        runs = skill_segments(seq)
+        for skill, start, end in runs:
+            band_ax.axvspan(start, end, color=cmap(skill % cmap.N), lw=0)
+            band_ax.text((start + end) / 2, 0.5, str(skill), ha="center", va="center", fontsize=7)
+        band_ax.set_xlim(0, len(seq))
+        band_ax.set_yticks([])
+        band_ax.set_xlabel("step", fontsize=7)
+        band_ax.tick_params(labelsize=7)
+        title = titles[i] if titles is not None else f"demo {i}"
+        if with_frames:
+            img_ax = axes[2 * i]
+            arr = frames_to_uint8_hwc(frames[i])
+            starts = [start for _, start, _ in runs]
+            if len(starts) > max_frames:
+                starts = [starts[j] for j in np.linspace(0, len(starts) - 1, max_frames).round().astype(int)]
+            starts = [min(s, len(arr) - 1) for s in starts]
+            img_ax.imshow(np.concatenate([arr[s] for s in starts], axis=1))
+            img_ax.set_xticks([(j + 0.5) * arr.shape[2] for j in range(len(starts))])
+            img_ax.set_xticklabels([f"t={s}" for s in starts], fontsize=7)
+            img_ax.set_yticks([])
+            img_ax.set_title(title, fontsize=9)
+        else:
+            band_ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    try:
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
