@@ -1,2 +1,10 @@
 """Demo datasets on TorchRL replay buffers: on-disk format, splits, samplers, HDF5 import/export."""
-__all__ = []
+from torchrl_skills.data.dataset import DemoDataset, EpisodeLoader, EpisodeSliceSampler
+from torchrl_skills.data.transforms import AttachLanguage, ImageToFloat, image_transform
+from torchrl_skills.data.writer import DemoWriter, read_metadata
+
+__all__ = [
+    "DemoWriter", "read_metadata",
+    "DemoDataset", "EpisodeLoader", "EpisodeSliceSampler",
+    "ImageToFloat", "image_transform", "AttachLanguage",
+]

@@ -1,0 +1,173 @@
+"""DemoDataset: subsets (split / filter / first_n), window sampler boundaries and masks, whole-episode loader."""
+import pytest
+import torch
+from tensordict import MemoryMappedTensor
+
+from torchrl_skills import keys
+from torchrl_skills.data import DemoDataset, image_transform
+from torchrl_skills.testing import make_dataset, make_episode
+
+LENGTHS = [3, 9, 2, 7, 5, 12, 4, 6]
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "ds"
+    return make_dataset(root, len(LENGTHS), num_tasks=2, lengths=LENGTHS,
+                        image_keys=(keys.IMAGE, keys.WRIST_IMAGE))
+
+
+def _check_windows(batch, ds, L):
+    B = batch.batch_size[0]
+    assert batch.batch_size == (B, L)
+    mask = batch[keys.MASK]
+    assert mask.shape == (B, L) and mask.dtype == torch.bool
+    ep = batch[keys.EPISODE]
+    step = batch[keys.STEP].squeeze(-1)
+    lengths = dict(zip(ds.episode_ids, ds.episode_lengths))
+    for b in range(B):
+        valid = mask[b]
+        n = int(valid.sum())
+        assert n >= 1 and valid[:n].all() and not valid[n:].any()  # padding only at the end
+        assert (ep[b, :n] == ep[b, 0]).all(), "a window crossed an episode boundary"
+        assert int(ep[b, 0]) in lengths
+        assert torch.equal(step[b, :n], step[b, 0] + torch.arange(n)), "steps not consecutive"
+        T = lengths[int(ep[b, 0])]
+        assert n == min(L, T)
+        assert int(step[b, n - 1]) <= T - 1
+        # the window's content is the episode's
+        ref = ds.episode(int(ep[b, 0]))
+        torch.testing.assert_close(batch[keys.IMAGE][b, :n], ref[keys.IMAGE][step[b, 0]: step[b, 0] + n])
+        assert batch[keys.IS_INIT][b, 0].item()
+
+
+def test_window_buffer_shapes_masks_boundaries(ds):
+    L = 5
+    rb = ds.window_buffer(batch_size=16, slice_len=L, seed=0)
+    seen = set()
+    for _ in range(20):
+        batch = rb.sample()
+        _check_windows(batch, ds, L)
+        seen |= set(batch[keys.EPISODE][:, 0].tolist())
+        assert batch[keys.IMAGE].dtype == torch.uint8 and batch[keys.IMAGE].shape[-3:] == (3, 8, 8)
+    assert seen == set(ds.episode_ids)
+
+
+def test_window_language_and_task_id(ds):
+    batch = ds.window_buffer(batch_size=8, slice_len=3, seed=1).sample()
+    langs = batch[keys.LANGUAGE]
+    for b in range(8):
+        tid = int(batch[keys.TASK_ID][b, 0])
+        assert langs[b][0] == f"do task {tid}"
+        assert (batch[keys.TASK_ID][b] == tid).all()
+
+
+def test_window_buffer_no_pad_and_subset(ds):
+    train, valid = ds.split(valid_fraction=0.25, seed=0)
+    rb = train.window_buffer(batch_size=32, slice_len=6, pad=False, seed=0)
+    batch = rb.sample()
+    assert batch[keys.MASK].all()
+    eps = set(batch[keys.EPISODE][:, 0].tolist())
+    long_train = {e for e, n in zip(train.episode_ids, train.episode_lengths) if n >= 6}
+    assert eps <= long_train and eps
+    _check_windows(batch, train, 6)
+    with pytest.raises(ValueError, match="no episode has 50 steps"):
+        ds.window_buffer(batch_size=2, slice_len=50, pad=False)
+
+
+def test_window_padding_is_masked(ds):
+    short = ds.filter(tasks=["task_0"]).first_n(2)  # episodes 0 (3 steps) and 2 (2 steps)
+    assert short.episode_lengths == [3, 2]
+    batch = short.window_buffer(batch_size=8, slice_len=5, seed=0).sample()
+    _check_windows(batch, short, 5)
+    n_valid = batch[keys.MASK].sum(-1)
+    assert set(n_valid.tolist()) <= {2, 3} and (n_valid < 5).all()
+
+
+def test_window_seed_reproducible(ds):
+    a = ds.window_buffer(batch_size=8, slice_len=4, seed=3).sample()
+    b = ds.window_buffer(batch_size=8, slice_len=4, seed=3).sample()
+    assert torch.equal(a["index"], b["index"])
+
+
+def test_image_transform_in_buffer(ds):
+    rb = ds.window_buffer(batch_size=4, slice_len=3, transform=image_transform(size=4), seed=0)
+    batch = rb.sample()
+    for k in (keys.IMAGE, keys.WRIST_IMAGE):
+        x = batch[k]
+        assert x.dtype == torch.float32 and x.shape == (4, 3, 3, 4, 4)
+        assert 0 <= x.min() and x.max() <= 1
+    raw = ds.window_buffer(batch_size=4, slice_len=3, transform=image_transform(), seed=0).sample()
+    b, t = 0, 0
+    s0 = int(raw[keys.STEP][b, t])
+    ref = ds.episode(int(raw[keys.EPISODE][b, t]))[keys.IMAGE][s0].float() / 255
+    torch.testing.assert_close(raw[keys.IMAGE][b, t], ref)
+
+
+def test_episode_loader_pads_and_covers_each_episode_once(ds):
+    loader = ds.episode_loader(3, shuffle=True, seed=0)
+    assert len(loader) == 3
+    seen = []
+    for batch in loader:
+        B, T = batch.batch_size
+        mask = batch[keys.MASK]
+        lens = mask.sum(-1)
+        assert T == int(lens.max())  # padded to the longest of this batch
+        for b in range(B):
+            n = int(lens[b])
+            assert mask[b, :n].all() and not mask[b, n:].any()
+            ep = int(batch[keys.EPISODE][b, 0])
+            assert n == dict(zip(ds.episode_ids, ds.episode_lengths))[ep]
+            assert batch[keys.IS_INIT][b, 0].item() and not batch[keys.IS_INIT][b, 1:].any()
+            torch.testing.assert_close(batch[keys.ACTION][b, :n], ds.episode(ep)[keys.ACTION])
+            assert (batch[keys.ACTION][b, n:] == 0).all()
+            assert batch[keys.LANGUAGE][b][0] == f"do task {ep % 2}"
+            seen.append(ep)
+    assert sorted(seen) == ds.episode_ids
+    order1 = [int(b[keys.EPISODE][i, 0]) for b in ds.episode_loader(3, seed=0) for i in range(b.batch_size[0])]
+    assert order1 == seen  # same seed, same first pass
+    second = [int(b[keys.EPISODE][i, 0]) for b in loader for i in range(b.batch_size[0])]
+    assert sorted(second) == ds.episode_ids and second != seen  # reshuffled next epoch
+    plain = [int(b[keys.EPISODE][i, 0]) for b in ds.episode_loader(3, shuffle=False) for i in range(b.batch_size[0])]
+    assert plain == ds.episode_ids
+    assert len(ds.episode_loader(3, drop_last=True)) == 2
+
+
+def test_split_deterministic_disjoint_stratified(ds):
+    tr1, va1 = ds.split(valid_fraction=0.25, seed=0)
+    tr2, va2 = ds.split(valid_fraction=0.25, seed=0)
+    assert tr1.episode_ids == tr2.episode_ids and va1.episode_ids == va2.episode_ids
+    assert not set(tr1.episode_ids) & set(va1.episode_ids)
+    assert sorted(tr1.episode_ids + va1.episode_ids) == ds.episode_ids
+    assert sorted(va1.episode_task_ids) == [0, 1]  # one per task
+    splits = {tuple(ds.split(valid_fraction=0.25, seed=s)[1].episode_ids) for s in range(6)}
+    assert len(splits) > 1
+    tr, va = ds.split(valid_fraction=0.0)
+    assert va.num_episodes == 0 and tr.num_episodes == len(LENGTHS)
+
+
+def test_filter_first_n_episode_td(ds):
+    t1 = ds.filter(tasks=["task_1"])
+    assert t1.episode_ids == [1, 3, 5, 7] and set(t1.episode_task_ids) == {1}
+    assert ds.filter(tasks=[1]).episode_ids == t1.episode_ids
+    assert ds.first_n(2).episode_ids == [0, 1, 2, 3]
+    assert ds.first_n(3, task="task_1").episode_ids == [1, 3, 5]
+    assert ds.first_n(2, task="task_1").episode_ids == ds.first_n(3, task="task_1").episode_ids[:2]
+    with pytest.raises(ValueError, match="task 'task_0' has 4 episodes here, fewer than n=5"):
+        ds.first_n(5, task="task_0")
+    with pytest.raises(KeyError, match="no task 'nope'"):
+        ds.filter(tasks=["nope"])
+    with pytest.raises(KeyError, match="episode 0 is not in this dataset"):
+        t1.episode(0)
+    assert t1.td.batch_size == (sum(LENGTHS[1::2]),)
+    torch.testing.assert_close(t1.td[keys.ACTION][:9], ds.episode(1)[keys.ACTION])
+    assert ds.first_n(2).td.batch_size == (sum(LENGTHS[:4]),)
+    assert ds.filter(success=False).num_episodes == 0
+
+
+def test_dataset_reopens_read_only_memmap(ds):
+    again = DemoDataset.open(ds.root)
+    assert isinstance(again.td[keys.IMAGE], MemoryMappedTensor)
+    torch.testing.assert_close(again.td[keys.IMAGE], ds.td[keys.IMAGE])
+    ref = make_episode(LENGTHS[3], seed=3, image_keys=(keys.IMAGE, keys.WRIST_IMAGE))
+    torch.testing.assert_close(again.episode(3)[keys.WRIST_IMAGE], ref[keys.WRIST_IMAGE])

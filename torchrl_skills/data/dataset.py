@@ -1,0 +1,444 @@
+"""Open a demo dataset written by :class:`~torchrl_skills.data.DemoWriter`: splits, subsets and samplers."""
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.envs.transforms import Compose, Transform
+
+from torchrl_skills import keys
+from torchrl_skills.data.transforms import AttachLanguage
+from torchrl_skills.data.writer import CHUNKS_DIR, STORAGE_DIR, read_metadata
+
+__all__ = ["DemoDataset", "EpisodeLoader", "EpisodeSliceSampler"]
+
+logger = logging.getLogger(__name__)
+
+
+class EpisodeSliceSampler(SliceSampler):
+    """A :class:`~torchrl.data.SliceSampler` restricted to a fixed set of episodes given by start row and length.
+
+    The boundaries come from the dataset index instead of a scan of the ``traj_key`` column, so a subset (a split,
+    a task filter, the first N demos) is sampled straight from the shared memmap storage without copying it.
+    Windows are drawn exactly as SliceSampler draws them (episode uniformly, then a start inside it), and never
+    cross an episode boundary.
+
+    Args:
+        starts: int64 ``[n]`` first storage row of each episode.
+        lengths: int64 ``[n]`` episode lengths.
+        **kwargs: passed to SliceSampler (``slice_len``, ``strict_length``, ``output_layout``, ...).
+    """
+
+    def __init__(self, starts: torch.Tensor, lengths: torch.Tensor, **kwargs) -> None:
+        kwargs.setdefault("traj_key", keys.EPISODE)
+        super().__init__(**kwargs)
+        starts = torch.as_tensor(starts, dtype=torch.int64).reshape(-1)
+        lengths = torch.as_tensor(lengths, dtype=torch.int64).reshape(-1)
+        if starts.numel() == 0:
+            raise ValueError("EpisodeSliceSampler needs at least one episode")
+        self._bounds = (starts.unsqueeze(-1), (starts + lengths - 1).unsqueeze(-1), lengths)
+
+    def _get_stop_and_length(self, storage, fallback=True):
+        return self._bounds
+
+
+class _EnsureMask(Transform):
+    """Add an all-True ``keys.MASK`` when the sampler wrote none (``strict_length=True`` windows are all full)."""
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[], out_keys=[keys.MASK])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:  # noqa: D102
+        if keys.MASK not in tensordict.keys(True):
+            tensordict.set(keys.MASK, torch.ones(tensordict.batch_size, dtype=torch.bool, device=tensordict.device))
+        return tensordict
+
+
+class EpisodeLoader:
+    """Iterate over whole episodes in batches, padded to the longest episode of each batch.
+
+    Each batch is a TensorDict ``[B, T_max]`` with every stored entry, ``keys.MASK`` (bool ``[B, T_max]``, False on
+    padding; padded steps are zeros), the stored ``keys.IS_INIT`` (True at t = 0 only) and ``keys.LANGUAGE``.
+    Every episode appears exactly once per pass; with ``shuffle=True`` pass ``e`` uses the permutation seeded
+    with ``seed + e``, so iteration is reproducible and differs between epochs. The last batch may be smaller
+    unless ``drop_last=True``.
+
+    Built by :meth:`DemoDataset.episode_loader`.
+    """
+
+    def __init__(
+        self,
+        dataset: "DemoDataset",
+        batch_size: int,
+        *,
+        shuffle: bool = True,
+        seed: int = 0,
+        transform: Transform | None = None,
+        drop_last: bool = False,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        if not isinstance(batch_size, int) or batch_size <= 0:
+            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+        self.dataset = dataset
+        self.batch_size = batch_size
+        self.shuffle = shuffle
+        self.seed = seed
+        self.transform = transform
+        self.drop_last = drop_last
+        self.device = torch.device(device)
+        self.epoch = 0
+        self._language = AttachLanguage(dataset.languages)
+
+    def __len__(self) -> int:
+        n = self.dataset.num_episodes
+        return n // self.batch_size if self.drop_last else -(-n // self.batch_size)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Choose the shuffling of the next pass (e.g. when resuming training at ``epoch``)."""
+        self.epoch = int(epoch)
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        n = self.dataset.num_episodes
+        if self.shuffle:
+            order = torch.randperm(n, generator=torch.Generator().manual_seed(self.seed + self.epoch))
+        else:
+            order = torch.arange(n)
+        self.epoch += 1
+        for b in range(len(self)):
+            yield self.collate(order[b * self.batch_size:(b + 1) * self.batch_size].tolist())
+
+    def collate(self, positions: Sequence[int]) -> TensorDictBase:
+        """The padded batch of the episodes at ``positions`` (indices into ``dataset.episode_ids``)."""
+        ds = self.dataset
+        starts = ds._starts[positions].tolist()
+        lengths = ds._lengths[positions].tolist()
+        T = max(lengths)
+        B = len(positions)
+        first = ds._storage[starts[0]:starts[0] + 1]
+        out = first.apply(lambda x: torch.zeros((B, T) + x.shape[1:], dtype=x.dtype), batch_size=[B, T])
+        mask = torch.zeros(B, T, dtype=torch.bool)
+        for i, (s, n) in enumerate(zip(starts, lengths)):
+            out[i, :n] = ds._storage[s:s + n]
+            mask[i, :n] = True
+        out.set(keys.MASK, mask)
+        out = self._language(out)
+        if self.device.type != "cpu":
+            out = out.to(self.device, non_blocking=True)
+        if self.transform is not None:
+            out = self.transform(out)
+        return out
+
+
+class DemoDataset:
+    """A demo dataset on disk (or a subset of one): memmap TensorDict, task table, splits and samplers.
+
+    Open with :meth:`open`. Subsets (:meth:`split`, :meth:`filter`, :meth:`first_n`) share the same memmap storage
+    and only restrict which episodes the samplers and loaders see; nothing is copied.
+
+    Attributes:
+        root: the dataset directory.
+        metadata: the dict in ``metadata.json``.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_skills import keys
+        >>> from torchrl_skills.testing import make_dataset
+        >>> ds = make_dataset(tempfile.mkdtemp() + "/demos", num_episodes=6, num_tasks=2)
+        >>> ds.num_episodes, sorted(ds.tasks)
+        (6, [0, 1])
+        >>> train, valid = ds.split(valid_fraction=0.34, seed=0)
+        >>> train.num_episodes, valid.num_episodes, set(train.episode_ids) & set(valid.episode_ids)
+        (4, 2, set())
+        >>> batch = train.window_buffer(batch_size=4, slice_len=3).sample()
+        >>> batch.batch_size, batch[keys.IMAGE].dtype, batch[keys.MASK].shape
+        (torch.Size([4, 3]), torch.uint8, torch.Size([4, 3]))
+        >>> batch = next(iter(ds.episode_loader(2, shuffle=False)))
+        >>> batch[keys.MASK].shape[0], batch[keys.IS_INIT][:, 0].all().item(), batch[keys.LANGUAGE][1][0]
+        (2, True, 'do task 1')
+    """
+
+    def __init__(self, root: Path, metadata: dict, storage: TensorDictBase, positions: torch.Tensor | None = None):
+        self.root = Path(root)
+        self.metadata = metadata
+        self._storage = storage
+        episodes = metadata["episodes"]
+        all_lengths = torch.tensor([e["length"] for e in episodes], dtype=torch.int64)
+        all_starts = torch.cumsum(all_lengths, 0) - all_lengths
+        if positions is None:
+            positions = torch.arange(len(episodes))
+        self._positions = torch.as_tensor(positions, dtype=torch.int64)
+        self._starts = all_starts[self._positions]
+        self._lengths = all_lengths[self._positions]
+        self._task_ids = torch.tensor([episodes[i]["task_id"] for i in self._positions.tolist()], dtype=torch.int64)
+        self._ids = [episodes[i]["episode"] for i in self._positions.tolist()]
+
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def open(cls, root: str | os.PathLike, *, allow_incomplete: bool = False) -> "DemoDataset":
+        """Open the dataset at ``root`` (read-only memmap).
+
+        Args:
+            root: dataset directory written by :class:`~torchrl_skills.data.DemoWriter`.
+
+        Keyword Args:
+            allow_incomplete: open a dataset whose writer was never closed (killed); the complete episodes written
+                so far are loaded into memory. Without it such a dataset raises ValueError.
+
+        Raises:
+            FileNotFoundError: no dataset at ``root``.
+            ValueError: the dataset is incomplete and ``allow_incomplete`` is False, or it has no episodes.
+        """
+        root = Path(root)
+        meta = read_metadata(root)
+        episodes = meta["episodes"]
+        if not meta.get("complete"):
+            if not allow_incomplete:
+                raise ValueError(
+                    f"{root}: dataset is incomplete (its writer was not closed; {len(episodes)} complete episodes "
+                    "on disk). Resume writing with DemoWriter(root, resume=True) and close() it, or open it with "
+                    "DemoDataset.open(root, allow_incomplete=True) to read the complete episodes"
+                )
+            if not episodes:
+                raise ValueError(f"{root}: incomplete dataset with no complete episode; nothing to open")
+            parts = []
+            offset = 0
+            old = TensorDict.load_memmap(root / STORAGE_DIR) if (root / STORAGE_DIR).is_dir() else None
+            for e in episodes:
+                if e.get("chunk"):
+                    parts.append(TensorDict.load_memmap(root / CHUNKS_DIR / f"{e['episode']:08d}").to_tensordict())
+                else:
+                    parts.append(old[offset:offset + e["length"]].to_tensordict())
+                    offset += e["length"]
+            logger.warning("%s: opening an incomplete dataset (%d episodes, loaded in memory)", root, len(episodes))
+            return cls(root, meta, torch.cat(parts, 0))
+        storage = TensorDict.load_memmap(root / STORAGE_DIR)
+        if storage.batch_size[0] != meta["num_steps"]:
+            raise ValueError(
+                f"{root}: storage holds {storage.batch_size[0]} steps but metadata lists {meta['num_steps']}; "
+                "the dataset is corrupted"
+            )
+        return cls(root, meta, storage)
+
+    def _subset(self, mask_or_positions: torch.Tensor) -> "DemoDataset":
+        sel = torch.as_tensor(mask_or_positions)
+        positions = self._positions[sel] if sel.dtype == torch.bool else self._positions[sel.long()]
+        return DemoDataset(self.root, self.metadata, self._storage, positions)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def num_episodes(self) -> int:
+        """Number of episodes in this (sub)set."""
+        return len(self._ids)
+
+    @property
+    def num_steps(self) -> int:
+        """Number of steps in this (sub)set."""
+        return int(self._lengths.sum())
+
+    def __len__(self) -> int:
+        return self.num_steps
+
+    @property
+    def episode_ids(self) -> list[int]:
+        """Episode ids of this (sub)set, in storage order."""
+        return list(self._ids)
+
+    @property
+    def episode_lengths(self) -> list[int]:
+        """Episode lengths, aligned with :attr:`episode_ids`."""
+        return self._lengths.tolist()
+
+    @property
+    def episode_task_ids(self) -> list[int]:
+        """Task id of each episode, aligned with :attr:`episode_ids`."""
+        return self._task_ids.tolist()
+
+    @property
+    def episode_success(self) -> list[bool | None]:
+        """Recorded success of each episode, aligned with :attr:`episode_ids`."""
+        eps = self.metadata["episodes"]
+        return [eps[i]["success"] for i in self._positions.tolist()]
+
+    @property
+    def tasks(self) -> dict[int, dict]:
+        """The dataset's task table: ``{task_id: {"name": str, "language": str}}`` (all tasks, not only this subset's)."""
+        return {t["task_id"]: {"name": t["name"], "language": t["language"]} for t in self.metadata["tasks"]}
+
+    @property
+    def languages(self) -> dict[int, str]:
+        """``{task_id: instruction}``."""
+        return {t["task_id"]: t["language"] for t in self.metadata["tasks"]}
+
+    def task_id(self, task: str | int) -> int:
+        """The id of a task given by name (or by id, checked)."""
+        for t in self.metadata["tasks"]:
+            if t["name"] == task or t["task_id"] == task:
+                return t["task_id"]
+        names = [t["name"] for t in self.metadata["tasks"]]
+        raise KeyError(f"{self.root}: no task {task!r} in the task table (tasks: {names})")
+
+    @property
+    def td(self) -> TensorDictBase:
+        """The steps of this (sub)set as a TensorDict ``[N]``.
+
+        For the whole dataset (or any subset whose episodes are contiguous on disk) this is a zero-copy memmap view;
+        for other subsets the episodes are gathered into memory. Prefer the samplers for large subsets.
+        """
+        if self.num_episodes == 0:
+            return self._storage[:0]
+        start = int(self._starts[0])
+        stop = int(self._starts[-1] + self._lengths[-1])
+        if stop - start == self.num_steps and bool((self._starts[1:] == (self._starts + self._lengths)[:-1]).all()):
+            return self._storage[start:stop]
+        return torch.cat([self._storage[int(s):int(s + n)] for s, n in zip(self._starts, self._lengths)], 0)
+
+    def episode(self, episode_id: int) -> TensorDictBase:
+        """The steps of one episode (by id) as a zero-copy TensorDict ``[T]``."""
+        try:
+            i = self._ids.index(int(episode_id))
+        except ValueError:
+            raise KeyError(
+                f"{self.root}: episode {episode_id} is not in this dataset (ids {self._ids[:5]}...{self._ids[-3:]})"
+            ) from None
+        s, n = int(self._starts[i]), int(self._lengths[i])
+        return self._storage[s:s + n]
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(root={str(self.root)!r}, num_episodes={self.num_episodes}, "
+                f"num_steps={self.num_steps}, tasks={len(self.metadata['tasks'])})")
+
+    # ------------------------------------------------------------------ subsets
+    def split(self, valid_fraction: float = 0.1, seed: int = 0) -> tuple["DemoDataset", "DemoDataset"]:
+        """Split by episode into (train, valid), deterministically for a given seed.
+
+        The split is stratified by task: each task contributes ``round(valid_fraction * n_task)`` episodes to valid
+        (at least one when ``valid_fraction > 0`` and the task has two or more episodes).
+        """
+        if not 0.0 <= valid_fraction < 1.0:
+            raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction}")
+        gen = torch.Generator().manual_seed(seed)
+        valid = torch.zeros(self.num_episodes, dtype=torch.bool)
+        for task in sorted(set(self._task_ids.tolist())):
+            idx = (self._task_ids == task).nonzero().squeeze(-1)
+            n_valid = int(round(valid_fraction * idx.numel()))
+            if valid_fraction > 0 and idx.numel() >= 2:
+                n_valid = min(max(n_valid, 1), idx.numel() - 1)
+            perm = idx[torch.randperm(idx.numel(), generator=gen)]
+            valid[perm[:n_valid]] = True
+        return self._subset(~valid), self._subset(valid)
+
+    def filter(self, tasks: Sequence[str | int] | None = None, *, success: bool | None = None) -> "DemoDataset":
+        """Keep the episodes of the given tasks (names or ids) and/or with the given recorded success."""
+        keep = torch.ones(self.num_episodes, dtype=torch.bool)
+        if tasks is not None:
+            ids = torch.tensor([self.task_id(t) for t in tasks], dtype=torch.int64)
+            keep &= torch.isin(self._task_ids, ids)
+        if success is not None:
+            keep &= torch.tensor([s is not None and bool(s) == success for s in self.episode_success], dtype=torch.bool)
+        return self._subset(keep)
+
+    def first_n(self, n: int, task: str | int | None = None) -> "DemoDataset":
+        """The first ``n`` episodes (in write order) of ``task``, or of each task when ``task`` is None.
+
+        This is the downstream few-demo regime (5 / 10 / 25 / 50 / 100 demos): the n-demo set is a prefix of the
+        (n+k)-demo set.
+        """
+        if not isinstance(n, int) or n <= 0:
+            raise ValueError(f"n must be a positive int, got {n!r}")
+        tasks = [self.task_id(task)] if task is not None else sorted(set(self._task_ids.tolist()))
+        keep = []
+        for t in tasks:
+            idx = (self._task_ids == t).nonzero().squeeze(-1).tolist()
+            if len(idx) < n:
+                name = self.tasks[t]["name"]
+                raise ValueError(f"{self.root}: task {name!r} has {len(idx)} episodes here, fewer than n={n}")
+            keep += idx[:n]
+        return self._subset(torch.tensor(sorted(keep), dtype=torch.int64))
+
+    # ------------------------------------------------------------------ samplers
+    def _transform(self, transform: Transform | None, device) -> Transform:
+        parts = [_EnsureMask(), AttachLanguage(self.languages)]
+        if torch.device(device).type != "cpu":
+            from torchrl.envs.transforms import DeviceCastTransform
+
+            parts.append(DeviceCastTransform(device))
+        if transform is not None:
+            parts.append(transform)
+        return Compose(*parts)
+
+    def window_buffer(
+        self,
+        batch_size: int,
+        slice_len: int,
+        *,
+        transform: Transform | None = None,
+        pad: bool = True,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+        prefetch: int | None = None,
+    ) -> TensorDictReplayBuffer:
+        """A replay buffer that samples ``[batch_size, slice_len]`` windows that never cross an episode boundary.
+
+        Built on ``TensorStorage`` over the memmap and :class:`EpisodeSliceSampler` (a ``SliceSampler`` with
+        ``traj_key=keys.EPISODE``, ``output_layout="batch_time"``). Each batch holds the stored entries plus
+        ``keys.MASK`` (False on the padding of episodes shorter than ``slice_len``; padded steps repeat the last
+        real step), ``keys.LANGUAGE`` and ``keys.TASK_ID``. As TorchRL's sampler does, ``keys.IS_INIT`` is set on
+        the first step of every window and ``("next", "truncated")`` at its end.
+
+        Args:
+            batch_size: number of windows per batch.
+            slice_len: window length.
+
+        Keyword Args:
+            transform: applied after sampling (e.g. :func:`~torchrl_skills.data.image_transform`).
+            pad: keep episodes shorter than ``slice_len`` (padded + masked). With ``pad=False`` only full windows
+                are drawn and shorter episodes are skipped.
+            device: where batches go (moved before ``transform`` runs).
+            seed: seeds the buffer's generator for reproducible sampling.
+            prefetch: number of batches prepared in background threads.
+        """
+        if not isinstance(batch_size, int) or batch_size <= 0:
+            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+        if not isinstance(slice_len, int) or slice_len <= 0:
+            raise ValueError(f"slice_len must be a positive int, got {slice_len!r}")
+        starts, lengths = self._starts, self._lengths
+        if not pad:
+            ok = lengths >= slice_len
+            if not ok.any():
+                raise ValueError(
+                    f"{self.root}: no episode has {slice_len} steps (longest: {int(lengths.max())}); "
+                    "use pad=True or a shorter slice_len"
+                )
+            starts, lengths = starts[ok], lengths[ok]
+        sampler = EpisodeSliceSampler(
+            starts, lengths, slice_len=slice_len, strict_length=not pad, output_layout="batch_time",
+            traj_key=keys.EPISODE,
+        )
+        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        return TensorDictReplayBuffer(
+            storage=TensorStorage(self._storage),
+            sampler=sampler,
+            batch_size=batch_size * slice_len,
+            transform=self._transform(transform, device),
+            generator=generator,
+            prefetch=prefetch,
+        )
+
+    def episode_loader(
+        self,
+        batch_size: int,
+        *,
+        shuffle: bool = True,
+        seed: int = 0,
+        transform: Transform | None = None,
+        drop_last: bool = False,
+        device: torch.device | str = "cpu",
+    ) -> EpisodeLoader:
+        """Whole episodes, each once per pass, padded to the longest in the batch. See :class:`EpisodeLoader`."""
+        return EpisodeLoader(self, batch_size, shuffle=shuffle, seed=seed, transform=transform,
+                             drop_last=drop_last, device=device)
