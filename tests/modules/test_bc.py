@@ -54,7 +54,7 @@ def test_output_keys_shapes_and_deterministic_action():
     assert td[keys.ACTION].shape == (2, 7)
     assert set(td[keys.ACTION][:, -1].tolist()) <= {-1.0, 1.0}
     assert td[BC_DIST["loc"]].shape == (2, 2, 6)
-    assert ("next", "recurrent_state_h") in td.keys(True)
+    assert ("next", "recurrent_state", "bc_h") in td.keys(True)
 
 
 def test_no_gripper_and_camera_encoder():

@@ -1,7 +1,19 @@
 """Networks (plain nn.Modules) and their TensorDictModule wrappers."""
 __all__ = []
 # --- paper A: skills, encoders, heads ---
-from torchrl_skills.modules.bc import BC_DIST, BC_HIDDEN, bc_primers, make_bc_actor  # noqa: E402
+from torchrl_skills.modules.bc import (  # noqa: E402
+    BC_DIST, BC_HIDDEN, BC_RECURRENT, BCModelConfig, bc_primers, make_bc_actor, make_bc_model,
+)
 
-__all__ += ["make_bc_actor", "bc_primers", "BC_HIDDEN", "BC_DIST"]
+__all__ += ["BCModelConfig", "make_bc_model", "make_bc_actor", "bc_primers", "BC_HIDDEN", "BC_DIST", "BC_RECURRENT"]
 # --- paper B: visual encoders, decoders, policies ---
+from torchrl_skills.modules.decoders import FitVidDecoder  # noqa: E402
+from torchrl_skills.modules.fitvid import FITVID_PRESETS, FitVidBlock, FitVidEncoder, SqueezeExcite, to_float_image  # noqa: E402
+from torchrl_skills.modules.policies import LOC_KEY, POLICY_PRESETS, SCALE_KEY, GaussianMLP, make_gaussian_policy  # noqa: E402
+from torchrl_skills.modules.visual import R3MEncoder, ResNet18Encoder, load_r3m_state_dict, make_encoder_module  # noqa: E402
+
+__all__ += [
+    "FITVID_PRESETS", "FitVidBlock", "FitVidEncoder", "FitVidDecoder", "SqueezeExcite", "to_float_image",
+    "ResNet18Encoder", "R3MEncoder", "load_r3m_state_dict", "make_encoder_module",
+    "POLICY_PRESETS", "LOC_KEY", "SCALE_KEY", "GaussianMLP", "make_gaussian_policy",
+]

@@ -12,7 +12,7 @@ finetuned from a fresh initialisation.
 ``ProbabilisticTensorDictModule(GMMGripperDistribution)`` (writes ``keys.ACTION``).
 
 It runs whole ``[B, T]`` episodes under ``set_recurrent_mode(True)`` (training: ``keys.IS_INIT`` marks t = 0) and
-one step at a time while acting, carrying its LSTM state in ``("next", "recurrent_state_*")``; give the env
+one step at a time while acting, carrying its LSTM state in ``("next", "recurrent_state", "bc_h"/"bc_c")``; give the env
 ``InitTracker()`` and :func:`bc_primers` (or :func:`torchrl.modules.utils.get_primers_from_module`).
 
 Reference:
@@ -39,6 +39,7 @@ Examples:
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 from tensordict.nn import (
@@ -53,10 +54,12 @@ from torchrl.modules import LSTMModule
 from torchrl_skills import keys
 from torchrl_skills.modules.heads import GMMGripperDistribution, GMMGripperHead
 
-__all__ = ["make_bc_actor", "bc_primers", "BC_HIDDEN", "BC_DIST"]
+__all__ = ["BCModelConfig", "make_bc_model", "make_bc_actor", "bc_primers", "BC_HIDDEN", "BC_DIST", "BC_RECURRENT"]
 
 #: The LSTM output of the BC policy.
 BC_HIDDEN = ("bc", "hidden")
+#: The LSTM (h, c) carried while acting (``("next", ...)`` holds the updated ones).
+BC_RECURRENT = ((keys.RECURRENT_STATE, "bc_h"), (keys.RECURRENT_STATE, "bc_c"))
 #: The distribution parameters written by the head, by GMMGripperDistribution argument name.
 BC_DIST = {
     "logits": ("bc", "dist", "logits"),
@@ -64,6 +67,88 @@ BC_DIST = {
     "scale": ("bc", "dist", "scale"),
     "gripper_logits": ("bc", "dist", "gripper_logits"),
 }
+
+
+@dataclasses.dataclass
+class BCModelConfig:
+    """Sizes of the multitask BC policy; defaults are Paper A's (Appendix C.2: same encoder, 1024-wide LSTM/head)."""
+
+    image_keys: tuple = (keys.IMAGE, keys.WRIST_IMAGE)
+    """Image entries, one camera encoder each (empty = no pixels)."""
+    camera: str = "resnet18"
+    """Camera encoder: "resnet18" (LIBERO-style) or "conv" (small, for CPU)."""
+    camera_dim: int = 64
+    """Features per camera."""
+    norm: str = "group"
+    """Norm layers of the ResNet trunk: "group" or "batch"."""
+    state_dim: int = 9
+    """Proprio size (joint 7 + gripper 2)."""
+    object_state_dim: int = 0
+    """Object-state size in the feature (0 = not used)."""
+    task_embedding_dim: int = 0
+    """Size of a given task embedding (keys.TASK_EMBEDDING); 0 = not used."""
+    num_tasks: int = 0
+    """If > 0, learn an nn.Embedding of keys.TASK_ID (set to the number of tasks)."""
+    task_embed_dim: int = 32
+    """Size of the learned task embedding."""
+    lstm_hidden: int = 1024
+    """LSTM width (paper: 1024)."""
+    lstm_layers: int = 1
+    """LSTM layers."""
+    head_hidden: tuple = (1024, 1024)
+    """GMM head hidden layers (paper: two of 1024)."""
+    n_components: int = 5
+    """GMM components over the arm dims (LIBERO: 5)."""
+    arm_dim: int = 6
+    """Continuous action dims (robosuite OSC: 6)."""
+    gripper: bool = True
+    """Model the last action dim as a 2-way gripper categorical."""
+
+    def __post_init__(self) -> None:
+        for name in ("lstm_hidden", "lstm_layers", "n_components", "arm_dim"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"BCModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.camera not in ("resnet18", "conv"):
+            raise ValueError(f"BCModelConfig.camera must be 'resnet18' or 'conv', got {self.camera!r}")
+        if self.task_embedding_dim > 0 and self.num_tasks > 0:
+            raise ValueError("BCModelConfig: set task_embedding_dim or num_tasks, not both")
+        self.image_keys = tuple(tuple(k) if isinstance(k, list) else k for k in self.image_keys)
+        self.head_hidden = tuple(self.head_hidden)
+
+    @classmethod
+    def like(cls, skill_config, **overrides) -> "BCModelConfig":
+        """The BC config with the same inputs/encoder as a :class:`~torchrl_skills.modules.skills.SkillModelConfig`."""
+        names = ("image_keys", "camera", "camera_dim", "norm", "state_dim", "object_state_dim", "task_embedding_dim",
+                 "num_tasks", "task_embed_dim", "n_components", "arm_dim", "gripper")
+        values = {n: getattr(skill_config, n) for n in names if hasattr(skill_config, n)}
+        if hasattr(skill_config, "lstm_hidden"):
+            values["lstm_hidden"] = skill_config.lstm_hidden
+        if hasattr(skill_config, "subpolicy_mlp"):
+            values["head_hidden"] = tuple(skill_config.subpolicy_mlp)
+        values.update(overrides)
+        return cls(**values)
+
+
+def make_bc_model(cfg: BCModelConfig | None = None) -> ProbabilisticTensorDictSequential:
+    """The BC actor built from a config, with the skill model's encoder classes.
+
+    Examples:
+        >>> actor = make_bc_model(BCModelConfig(image_keys=(), lstm_hidden=8, head_hidden=(8,), num_tasks=2))
+        >>> actor.in_keys
+        [('observation', 'state'), 'task_id', ('recurrent_state', 'bc_h'), ('recurrent_state', 'bc_c'), 'is_init']
+    """
+    from torchrl_skills.modules.encoders import ObservationEncoder, make_camera_encoder
+
+    cfg = cfg or BCModelConfig()
+    cams = [make_camera_encoder(cfg.camera, out_dim=cfg.camera_dim, norm=cfg.norm) for _ in cfg.image_keys]
+    encoder = ObservationEncoder(
+        cams, image_keys=list(cfg.image_keys), state_dim=cfg.state_dim, object_state_dim=cfg.object_state_dim,
+        task_embedding_dim=cfg.task_embedding_dim, num_tasks=cfg.num_tasks, task_embed_dim=cfg.task_embed_dim,
+    )
+    return make_bc_actor(
+        encoder, action_dim=cfg.arm_dim + (1 if cfg.gripper else 0), gripper=cfg.gripper, hidden_size=cfg.lstm_hidden,
+        num_layers=cfg.lstm_layers, n_components=cfg.n_components, head_hidden=cfg.head_hidden,
+    )
 
 
 def make_bc_actor(
@@ -106,7 +191,8 @@ def make_bc_actor(
     if arm_dim < 1:
         raise ValueError(f"make_bc_actor: action_dim={action_dim} leaves no continuous dims (gripper={gripper})")
     lstm = LSTMModule(
-        input_size=int(feature_dim), hidden_size=hidden_size, num_layers=num_layers, in_key=feature_key, out_key=BC_HIDDEN
+        input_size=int(feature_dim), hidden_size=hidden_size, num_layers=num_layers,
+        in_keys=[feature_key, *BC_RECURRENT], out_keys=[BC_HIDDEN, *[("next", *k) for k in BC_RECURRENT]],
     )
     head = GMMGripperHead(hidden_size, arm_dim=arm_dim, n_components=n_components, hidden=tuple(head_hidden), gripper=gripper)
     dist_keys = BC_DIST if gripper else {k: v for k, v in BC_DIST.items() if k != "gripper_logits"}
