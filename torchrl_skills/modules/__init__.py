@@ -1,6 +1,23 @@
 """Networks (plain nn.Modules) and their TensorDictModule wrappers."""
 __all__ = []
 # --- paper A: skills, encoders, heads ---
+from torchrl_skills.modules.encoders import (  # noqa: E402
+    MLPEncoder, ObservationEncoder, ResNet18SpatialSoftmax, SmallConvEncoder, SpatialSoftmax, make_camera_encoder,
+)
+from torchrl_skills.modules.heads import GMMGripperDistribution, GMMGripperHead  # noqa: E402
+from torchrl_skills.modules.skills import (  # noqa: E402
+    ContinuousSkillModule, ContinuousSkillPolicy, DiscreteSkillModule, DiscreteSkillPolicy, SelectSkillModule,
+    SkillActor, SkillModel, SkillModelConfig, Subpolicy, SubpolicyModule, VariationalModule, VariationalNetwork,
+    make_skill_actor, make_skill_model,
+)
+
+__all__ += [
+    "MLPEncoder", "ObservationEncoder", "ResNet18SpatialSoftmax", "SmallConvEncoder", "SpatialSoftmax",
+    "make_camera_encoder", "GMMGripperDistribution", "GMMGripperHead",
+    "ContinuousSkillModule", "ContinuousSkillPolicy", "DiscreteSkillModule", "DiscreteSkillPolicy",
+    "SelectSkillModule", "SkillActor", "SkillModel", "SkillModelConfig", "Subpolicy", "SubpolicyModule",
+    "VariationalModule", "VariationalNetwork", "make_skill_actor", "make_skill_model",
+]
 from torchrl_skills.modules.bc import (  # noqa: E402
     BC_DIST, BC_HIDDEN, BC_RECURRENT, BCModelConfig, bc_primers, make_bc_actor, make_bc_model,
 )

@@ -8,3 +8,8 @@ __all__ = [
     # --- data (helper C)
     "make_episode", "make_dataset", "default_lengths", "write_robomimic_hdf5", "write_libero_hdf5", "rotate_180",
 ]
+
+# --- paper A skills (helper E1)
+from torchrl_skills.testing.nets import tiny_skill_batch, tiny_skill_config  # noqa: E402
+
+__all__ += ["tiny_skill_config", "tiny_skill_batch"]
