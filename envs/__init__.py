@@ -1,6 +1,34 @@
 """Simulator layer: robosuite and MetaWorld as TorchRL envs, shift knobs, transforms, task registry.
 
-Installed as ``torchrl_skills.envs``. Importing this package does not import a simulator;
-each wrapper imports its simulator when it is built.
+Installed as ``torchrl_skills.envs``. Importing this package does not import a simulator (each wrapper
+imports its simulator when it is built), but it selects a headless OpenGL backend (``MUJOCO_GL=egl``
+when there is no display and the user set nothing) before robosuite can read it.
 """
-__all__ = []
+from torchrl_skills.envs._gl import setup_gl_backend as _setup_gl_backend
+
+_setup_gl_backend()
+
+from torchrl_skills.envs.registry import TASKS, TaskSpec, get_task, list_tasks, make_env, register_task, task_index  # noqa: E402
+from torchrl_skills.envs.robosuite import RobosuiteEnv, RobosuiteWrapper, camera_keys  # noqa: E402
+from torchrl_skills.envs.shifts import ActionNoise, CameraOrbit, ColorRandomizer, NoisyPolicy, orbit_camera  # noqa: E402
+from torchrl_skills.envs.transforms import make_transforms  # noqa: E402
+
+__all__ = [
+    "RobosuiteEnv",
+    "RobosuiteWrapper",
+    "camera_keys",
+    "TaskSpec",
+    "TASKS",
+    "get_task",
+    "list_tasks",
+    "make_env",
+    "register_task",
+    "task_index",
+    "orbit_camera",
+    "CameraOrbit",
+    "ColorRandomizer",
+    "ActionNoise",
+    "NoisyPolicy",
+    "make_transforms",
+    # other helpers add their exports below this line
+]

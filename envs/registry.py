@@ -1,0 +1,189 @@
+"""Task registry: one :class:`TaskSpec` per task, shared by every recipe, and :func:`make_env`.
+
+Names are ``"<suite>/<task>"``: ``"robosuite/Lift"``, ``"metaworld/reach-v3"``, ... The robosuite entries
+live here; the MetaWorld entries come from ``torchrl_skills.envs.metaworld.metaworld_task_specs()`` and are
+loaded lazily the first time the registry is read (importing this module imports no simulator).
+
+Splits: ``"train"`` tasks are for pretraining, ``"test"`` tasks are held out for finetuning / the
+task-mismatch shift. For robosuite, the two tasks that have scripted experts (Lift, PickPlaceCan) are the
+held-out ``"test"`` tasks and the other seven are ``"train"``; MetaWorld follows ML10's train / test classes.
+
+Examples:
+    >>> spec = get_task("robosuite/Lift")
+    >>> spec.env_name, spec.horizon, spec.language_instruction
+    ('Lift', 200, 'lift the red cube')
+    >>> [t.name for t in list_tasks(suite="robosuite", split="test")]
+    ['robosuite/Lift', 'robosuite/PickPlaceCan']
+"""
+from __future__ import annotations
+
+import importlib
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["TaskSpec", "TASKS", "register_task", "get_task", "list_tasks", "task_index", "make_env"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything needed to build one task's env and to describe it.
+
+    Args:
+        name: registry name, ``"<suite>/<task>"``.
+        suite: ``"robosuite"`` or ``"metaworld"``.
+        env_name: the simulator's own task name (robosuite env class, MetaWorld env name).
+        language_instruction: the task text put in ``"language_instruction"``.
+        horizon: default episode length (truncation), in env steps.
+        splits: the splits the task belongs to (``"train"``, ``"test"``, ...).
+        objects: the task objects' body names (what the colour shift recolours by default).
+        kwargs: extra keyword arguments for the env constructor.
+        builder: ``"module:attr"`` of the env class / factory; called as ``builder(task=env_name, **kwargs)``.
+    """
+
+    name: str
+    suite: str
+    env_name: str
+    language_instruction: str
+    horizon: int
+    splits: tuple[str, ...] = ("train",)
+    objects: tuple[str, ...] = ()
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    builder: str = "torchrl_skills.envs.robosuite:RobosuiteEnv"
+
+    def __post_init__(self):
+        if "/" not in self.name:
+            raise ValueError(f"TaskSpec name {self.name!r} must be '<suite>/<task>', e.g. 'robosuite/Lift'")
+        if self.horizon <= 0:
+            raise ValueError(f"TaskSpec {self.name!r}: horizon must be > 0, got {self.horizon}")
+        if isinstance(self.splits, str):
+            raise TypeError(f"TaskSpec {self.name!r}: splits must be a tuple of names, got the string {self.splits!r}")
+
+
+def _rs(env_name, instruction, horizon, splits, objects):
+    return TaskSpec(f"robosuite/{env_name}", "robosuite", env_name, instruction, horizon, splits, objects)
+
+
+#: name -> TaskSpec, in registration order (the order defines :func:`task_index`).
+TASKS: dict[str, TaskSpec] = {
+    s.name: s
+    for s in [
+        _rs("Lift", "lift the red cube", 200, ("test",), ("cube_main",)),
+        _rs("Stack", "stack the red cube on top of the green cube", 400, ("train",), ("cubeA_main", "cubeB_main")),
+        _rs("PickPlaceCan", "pick up the can and place it in its bin", 400, ("test",), ("Can_main",)),
+        _rs("PickPlaceMilk", "pick up the milk carton and place it in its bin", 400, ("train",), ("Milk_main",)),
+        _rs("PickPlaceBread", "pick up the bread and place it in its bin", 400, ("train",), ("Bread_main",)),
+        _rs("PickPlaceCereal", "pick up the cereal box and place it in its bin", 400, ("train",), ("Cereal_main",)),
+        _rs("NutAssemblySquare", "fit the square nut onto the square peg", 400, ("train",), ("SquareNut_main",)),
+        _rs("NutAssemblyRound", "fit the round nut onto the round peg", 400, ("train",), ("RoundNut_main",)),
+        _rs("Door", "turn the handle and open the door", 300, ("train",), ("Door_main",)),
+    ]
+}
+
+_metaworld_loaded = False
+
+
+def register_task(spec: TaskSpec, *, overwrite: bool = False) -> TaskSpec:
+    """Add a task to the registry.
+
+    Raises:
+        ValueError: the name is taken (pass ``overwrite=True`` to replace it).
+    """
+    if spec.name in TASKS and not overwrite and TASKS[spec.name] != spec:
+        raise ValueError(f"task {spec.name!r} is already registered; pass overwrite=True to replace it")
+    TASKS[spec.name] = spec
+    return spec
+
+
+def _load_metaworld() -> None:
+    """Register the MetaWorld specs once, if ``torchrl_skills.envs.metaworld`` exists."""
+    global _metaworld_loaded
+    if _metaworld_loaded:
+        return
+    _metaworld_loaded = True
+    try:
+        module = importlib.import_module("torchrl_skills.envs.metaworld")
+    except ModuleNotFoundError as err:
+        if err.name in ("torchrl_skills.envs.metaworld", "metaworld"):
+            log.debug("MetaWorld tasks not registered: %s", err)
+            return
+        raise
+    specs = getattr(module, "metaworld_task_specs", None)
+    if specs is None:
+        log.debug("torchrl_skills.envs.metaworld has no metaworld_task_specs(); no MetaWorld tasks registered")
+        return
+    for spec in specs():
+        if spec.name not in TASKS:
+            TASKS[spec.name] = spec
+
+
+def get_task(name: str) -> TaskSpec:
+    """The spec of a registered task.
+
+    Args:
+        name: ``"<suite>/<task>"``; a bare robosuite task name (``"Lift"``) is accepted too.
+
+    Raises:
+        ValueError: an unknown name (the valid names are listed).
+    """
+    if name in TASKS:
+        return TASKS[name]
+    if f"robosuite/{name}" in TASKS:
+        return TASKS[f"robosuite/{name}"]
+    _load_metaworld()
+    if name in TASKS:
+        return TASKS[name]
+    raise ValueError(f"unknown task {name!r}; registered tasks: {list(TASKS)}")
+
+
+def list_tasks(suite: str | None = None, split: str | None = None) -> list[TaskSpec]:
+    """Registered tasks, optionally filtered by suite and split, in registration order."""
+    if suite != "robosuite":
+        _load_metaworld()
+    suites = {s.suite for s in TASKS.values()}
+    if suite is not None and suite not in suites and suite not in ("robosuite", "metaworld"):
+        raise ValueError(f"unknown suite {suite!r}; valid suites: {sorted(suites)}")
+    return [s for s in TASKS.values() if (suite is None or s.suite == suite) and (split is None or split in s.splits)]
+
+
+def task_index(name: str, suite: str | None = None, split: str | None = None) -> int:
+    """Position of a task in ``list_tasks(suite, split)``: a stable integer ``task_id``.
+
+    Examples:
+        >>> task_index("robosuite/PickPlaceCan", suite="robosuite")
+        2
+    """
+    spec = get_task(name)
+    names = [s.name for s in list_tasks(suite, split)]
+    if spec.name not in names:
+        raise ValueError(f"task {spec.name!r} is not in list_tasks(suite={suite!r}, split={split!r}): {names}")
+    return names.index(spec.name)
+
+
+def _resolve(builder: str):
+    module, _, attr = builder.partition(":")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ModuleNotFoundError, AttributeError) as err:
+        raise ImportError(f"cannot import the env builder {builder!r}: {err}") from err
+
+
+def make_env(name: str, **kwargs):
+    """Build the env of a registered task.
+
+    ``kwargs`` override the spec's own ``kwargs`` and go to the env constructor (for robosuite:
+    :class:`~torchrl_skills.envs.robosuite.RobosuiteEnv`'s arguments, e.g. ``cameras=()``, ``robot="Sawyer"``).
+
+    Raises:
+        ValueError: an unknown task name.
+
+    Examples:
+        >>> env = make_env("robosuite/Lift", cameras=(), seed=0)  # doctest: +SKIP
+        >>> env.reset()["observation", "state"].shape  # doctest: +SKIP
+        torch.Size([9])
+    """
+    spec = get_task(name)
+    builder = _resolve(spec.builder)
+    return builder(task=spec.env_name, **{**spec.kwargs, **kwargs})

@@ -1,0 +1,524 @@
+"""robosuite as a TorchRL env: :class:`RobosuiteWrapper` (around a live robosuite env) and :class:`RobosuiteEnv`.
+
+Follows ``torchrl/envs/libs/libero.py`` (same keys, same ``success`` / ``language_instruction`` entries)
+with the project's keys from :mod:`torchrl_skills.keys`.
+
+Output keys (defaults):
+
+- camera images, uint8 ``(3, H, W)`` and upright (robosuite renders in the OpenGL convention, bottom row
+  first; the env flips rows once). The **camera -> key rule**: the first camera whose name does not contain
+  ``"eye_in_hand"`` -> ``("observation", "image")``; the first ``*eye_in_hand*`` camera ->
+  ``("observation", "wrist_image")``; every other camera -> ``("observation", f"{camera}_image")``.
+  ``image_keys={camera: key}`` overrides any of these.
+- ``("observation", "state")``: float32, the robosuite obs keys in ``state_keys`` concatenated; default
+  ``("robot0_joint_pos", "robot0_gripper_qpos")`` = 7 + 2 dims for Panda, as LIBERO and DEPS.
+- ``("observation", "object_state")``: float32, robosuite's ``object-state`` vector.
+- ``"success"``: bool ``(1,)``, ``env._check_success()`` at every step (reset included).
+- ``"language_instruction"``: the task text (NonTensor) from :mod:`torchrl_skills.envs.registry`.
+- ``"task_id"``: int64 ``(1,)``, only when ``task_id=`` is given.
+- ``"reward"``: robosuite's own reward. With robosuite's defaults (``reward_shaping=False``,
+  ``reward_scale=1``) that is the sparse success reward: 1.0 on steps where the task is solved, else 0.
+  Pass ``env_kwargs={"reward_shaping": True}`` for robosuite's dense reward.
+- ``"done"`` / ``"terminated"`` / ``"truncated"``: TorchRL semantics. ``terminated`` = success when
+  ``terminate_on_success=True`` (default False: episodes run to the horizon, success is still reported);
+  ``truncated`` = the horizon was reached without termination.
+
+Actions: 7-d, bounded in [-1, 1] (robosuite's default OSC_POSE controller: 6 arm deltas + gripper).
+
+For scripted experts the env exposes ``base_env`` (the robosuite env), ``raw_obs`` (the last robosuite
+observation dict, numpy, refreshed on every reset / step), ``task``, ``robot`` and ``language_instruction``.
+
+Performance notes (2-core CPU, llvmpipe): ``hard_reset=False`` (default) resets in about 0.14 s instead of
+2.2 s; ``render_quality="fast"`` (default) turns MSAA and reflections off, a step with two 84x84 cameras
+drops from about 110 ms to 27 ms; ``cameras=()`` gives a state-only env that never renders. Several envs
+can live in one process: their render contexts are guarded (see :mod:`torchrl_skills.envs._gl`).
+"""
+from __future__ import annotations
+
+import importlib.util
+import logging
+import re
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs.common import _EnvWrapper
+
+from torchrl_skills import keys
+from torchrl_skills.envs import _gl
+from torchrl_skills.envs.shifts import CameraOrbit, ColorRandomizer
+
+__all__ = ["RobosuiteWrapper", "RobosuiteEnv", "camera_keys", "DEFAULT_STATE_KEYS", "DEFAULT_CAMERAS"]
+
+log = logging.getLogger(__name__)
+
+_has_robosuite = importlib.util.find_spec("robosuite") is not None
+
+#: joint positions (7) + gripper qpos (2) for Panda, as LIBERO and DEPS.
+DEFAULT_STATE_KEYS = ("robot0_joint_pos", "robot0_gripper_qpos")
+DEFAULT_CAMERAS = ("agentview", "robot0_eye_in_hand")
+_RENDER_QUALITIES = ("fast", "default")
+
+
+def _import_robosuite():
+    if not _has_robosuite:
+        raise ImportError("robosuite is not installed: pip install robosuite==1.5.2 'mujoco>=3.3,<3.4'")
+    _gl.setup_gl_backend()
+    import robosuite
+
+    return robosuite
+
+
+def camera_keys(cameras: Sequence[str], image_keys: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Map cameras to TensorDict keys with the documented rule.
+
+    The first camera that is not an eye-in-hand camera -> ``keys.IMAGE``; the first ``*eye_in_hand*``
+    camera -> ``keys.WRIST_IMAGE``; any other -> ``("observation", f"{camera}_image")``. ``image_keys``
+    overrides the key of the cameras it names.
+
+    Raises:
+        ValueError: ``image_keys`` names a camera that is not in ``cameras``, or two cameras share a key.
+
+    Examples:
+        >>> camera_keys(["agentview", "robot0_eye_in_hand", "frontview"])
+        {'agentview': ('observation', 'image'), 'robot0_eye_in_hand': ('observation', 'wrist_image'), 'frontview': ('observation', 'frontview_image')}
+        >>> camera_keys(["frontview"], image_keys={"frontview": "pixels"})
+        {'frontview': 'pixels'}
+    """
+    image_keys = dict(image_keys or {})
+    unknown = sorted(set(image_keys) - set(cameras))
+    if unknown:
+        raise ValueError(f"image_keys names cameras {unknown} that are not rendered; cameras: {list(cameras)}")
+    out: dict[str, Any] = {}
+    main = wrist = False
+    for cam in cameras:
+        if "eye_in_hand" in cam and not wrist:
+            key, wrist = keys.WRIST_IMAGE, True
+        elif "eye_in_hand" not in cam and not main:
+            key, main = keys.IMAGE, True
+        else:
+            key = (keys.OBSERVATION, f"{cam}_image")
+        out[cam] = image_keys.get(cam, key)
+    values = list(out.values())
+    if len(set(values)) != len(values):
+        raise ValueError(f"two cameras map to the same key: {out}; pass distinct image_keys")
+    return out
+
+
+def _default_instruction(task: str) -> str:
+    return " ".join(re.findall(r"[A-Z][a-z]*|[a-z]+|\d+", task)).lower()
+
+
+class RobosuiteWrapper(_EnvWrapper):
+    """A live robosuite env as a TorchRL env (keys, flags and GL handling described in the module doc).
+
+    GitHub: https://github.com/ARISE-Initiative/robosuite
+
+    Args:
+        env: a robosuite env (``robosuite.make(...)``). Give it ``ignore_done=True`` to let this wrapper
+            own the horizon; otherwise the horizon is capped at the robosuite env's.
+
+    Keyword Args:
+        image_keys (dict, optional): camera -> key overrides of the camera -> key rule.
+        state_keys (sequence of str, optional): robosuite obs keys concatenated into ``("observation","state")``.
+            Default :data:`DEFAULT_STATE_KEYS`.
+        horizon (int, optional): truncation horizon in env steps; default the robosuite env's ``horizon``.
+        terminate_on_success (bool): end episodes (``terminated=True``) on success. Default False.
+        render_quality (str): ``"fast"`` (MSAA and reflections off, about 4x faster on CPU) or
+            ``"default"`` (robosuite's settings).
+        camera_shift (CameraOrbit, optional): re-applied after every reset (a hard reset loses edits; they are
+            re-applied on the new model).
+        color_shift (ColorRandomizer, optional): re-applied (re-drawn) after every reset.
+        language_instruction (str, optional): the task text; default from the task registry.
+        task_id (int, optional): adds an int64 ``"task_id"`` entry of shape (1,).
+        seed (int, optional): seeds the placement / robot-noise rng and the shift rng (see :meth:`set_seed`).
+        device: device of the output tensordicts.
+
+    Examples:
+        >>> import robosuite  # doctest: +SKIP
+        >>> raw = robosuite.make("Lift", robots="Panda", has_renderer=False, has_offscreen_renderer=False,
+        ...                      use_camera_obs=False, ignore_done=True, hard_reset=False)  # doctest: +SKIP
+        >>> env = RobosuiteWrapper(raw, horizon=50)  # doctest: +SKIP
+        >>> env.rollout(3)["next", "observation", "state"].shape  # doctest: +SKIP
+        torch.Size([3, 9])
+    """
+
+    git_url = "https://github.com/ARISE-Initiative/robosuite"
+    libname = "robosuite"
+
+    def __init__(
+        self,
+        env=None,
+        *,
+        image_keys: Mapping[str, Any] | None = None,
+        state_keys: Sequence[str] | None = None,
+        horizon: int | None = None,
+        terminate_on_success: bool = False,
+        render_quality: str = "fast",
+        camera_shift: CameraOrbit | None = None,
+        color_shift: ColorRandomizer | None = None,
+        language_instruction: str | None = None,
+        task_id: int | None = None,
+        seed: int | None = None,
+        **kwargs,
+    ):
+        if render_quality not in _RENDER_QUALITIES:
+            raise ValueError(f"render_quality must be one of {_RENDER_QUALITIES}, got {render_quality!r}")
+        if camera_shift is not None and not isinstance(camera_shift, CameraOrbit):
+            raise TypeError(f"camera_shift must be a CameraOrbit, got {type(camera_shift).__name__}")
+        if color_shift is not None and not isinstance(color_shift, ColorRandomizer):
+            raise TypeError(f"color_shift must be a ColorRandomizer, got {type(color_shift).__name__}")
+        if horizon is not None and int(horizon) <= 0:
+            raise ValueError(f"horizon must be > 0, got {horizon}")
+        if state_keys is not None and isinstance(state_keys, str):
+            raise TypeError(f"state_keys must be a sequence of robosuite obs keys, got the string {state_keys!r}")
+        self._image_key_overrides = dict(image_keys or {})
+        self.proprio_keys = tuple(state_keys) if state_keys is not None else DEFAULT_STATE_KEYS
+        self._horizon_arg = horizon
+        self.terminate_on_success = bool(terminate_on_success)
+        self.render_quality = render_quality
+        self.camera_shift = camera_shift
+        self.color_shift = color_shift
+        self._instruction_arg = language_instruction
+        self.task_id = None if task_id is None else int(task_id)
+        self._shift_rng = np.random.default_rng(seed)
+        self.raw_obs: dict[str, np.ndarray] = {}
+        self._elapsed = 0
+        if env is not None:
+            kwargs["env"] = env
+        super().__init__(**kwargs)
+        if seed is not None:
+            self.set_seed(seed)
+
+    # ------------------------------------------------------------------ plumbing
+    @property
+    def lib(self):
+        return _import_robosuite()
+
+    @property
+    def base_env(self):
+        """The wrapped robosuite env."""
+        return self._env
+
+    def _check_kwargs(self, kwargs: dict):
+        if "env" not in kwargs:
+            raise TypeError("RobosuiteWrapper needs a robosuite env: RobosuiteWrapper(robosuite.make(...)), or use RobosuiteEnv")
+        from robosuite.environments.base import MujocoEnv
+
+        if not isinstance(kwargs["env"], MujocoEnv):
+            raise TypeError(f"RobosuiteWrapper expects a robosuite MujocoEnv, got {type(kwargs['env']).__name__}")
+
+    def _build_env(self, env, **kwargs):
+        self._guard(env)
+        return env
+
+    def _guard(self, env) -> bool:
+        """Guard the env's render context (and make it fast); True when something changed."""
+        ctx = getattr(env.sim, "_render_context_offscreen", None)
+        if ctx is None:
+            return False
+        changed = type(ctx) is not _gl._robosuite_guarded_class()
+        fast = self.render_quality == "fast"
+        if fast and env.sim.model.vis.quality.offsamples != 0:
+            changed = True
+        _gl.guard_robosuite_context(env.sim, fast=fast)
+        return changed
+
+    def _init_env(self) -> None:
+        pass
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self, env) -> None:
+        from robosuite import macros
+
+        self._flip = macros.IMAGE_CONVENTION == "opengl"
+        self.cameras = tuple(env.camera_names) if env.use_camera_obs else ()
+        self.image_keys = camera_keys(self.cameras, self._image_key_overrides)
+        self.task = type(env).__name__
+        self.robot = env.robots[0].name if len(env.robots) == 1 else tuple(r.name for r in env.robots)
+        horizon = self._horizon_arg if self._horizon_arg is not None else self._default_horizon(env)
+        if not env.ignore_done and horizon > env.horizon:
+            log.warning("horizon %d > the robosuite env's horizon %d (ignore_done=False): capped", horizon, env.horizon)
+            horizon = env.horizon
+        self.horizon = int(horizon)
+        self.language_instruction = self._instruction_arg or self._default_instruction()
+        obs = env.reset()
+        missing = [k for k in self.proprio_keys if k not in obs]
+        if missing:
+            valid = [k for k, v in obs.items() if np.ndim(v) <= 1]
+            raise ValueError(f"state_keys {missing} are not robosuite observations of {self.task}; valid keys: {valid}")
+        self._has_object_state = "object-state" in obs
+        state_dim = int(sum(np.size(obs[k]) for k in self.proprio_keys))
+        observation = Composite(
+            {keys.STATE[1]: Unbounded(shape=(state_dim,), dtype=torch.float32, device=self.device)},
+            shape=(),
+            device=self.device,
+        )
+        if self._has_object_state:
+            observation[keys.OBJECT_STATE[1]] = Unbounded(shape=(np.size(obs["object-state"]),), dtype=torch.float32, device=self.device)
+        spec = Composite(
+            {
+                keys.OBSERVATION: observation,
+                keys.LANGUAGE: NonTensor(shape=(), example_data=self.language_instruction, device=self.device),
+                keys.SUCCESS: Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            },
+            shape=(),
+            device=self.device,
+        )
+        for cam, key in self.image_keys.items():
+            h, w = obs[f"{cam}_image"].shape[:2]
+            spec[key] = Unbounded(shape=(3, h, w), dtype=torch.uint8, device=self.device)
+        if self.task_id is not None:
+            spec[keys.TASK_ID] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
+        self.observation_spec = spec
+        low, high = env.action_spec
+        self.action_spec = Bounded(
+            low=torch.as_tensor(low, dtype=torch.float32),
+            high=torch.as_tensor(high, dtype=torch.float32),
+            shape=(len(low),),
+            dtype=torch.float32,
+            device=self.device,
+        )
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            {
+                keys.DONE: Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+                keys.TERMINATED: Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+                keys.TRUNCATED: Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            },
+            shape=(),
+            device=self.device,
+        )
+
+    def _registry_spec(self):
+        from torchrl_skills.envs.registry import TASKS
+
+        return TASKS.get(f"robosuite/{self.task}")
+
+    def _default_horizon(self, env) -> int:
+        spec = self._registry_spec()
+        return spec.horizon if spec is not None else int(env.horizon)
+
+    def _default_instruction(self) -> str:
+        spec = self._registry_spec()
+        return spec.language_instruction if spec is not None else _default_instruction(self.task)
+
+    # ------------------------------------------------------------------ data
+    def _read_image(self, image: np.ndarray) -> torch.Tensor:
+        if self._flip:
+            image = image[::-1]
+        return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
+
+    def _read_obs(self, obs: dict, success: bool) -> TensorDictBase:
+        state = np.concatenate([np.atleast_1d(obs[k]) for k in self.proprio_keys]).astype(np.float32)
+        observation = {keys.STATE[1]: torch.from_numpy(state)}
+        if self._has_object_state:
+            observation[keys.OBJECT_STATE[1]] = torch.from_numpy(np.asarray(obs["object-state"], dtype=np.float32))
+        data = {keys.OBSERVATION: observation, keys.SUCCESS: torch.tensor([success])}
+        out = TensorDict(data, batch_size=[])
+        for cam, key in self.image_keys.items():
+            out.set(key, self._read_image(obs[f"{cam}_image"]))
+        out.set_non_tensor(keys.LANGUAGE, self.language_instruction)
+        if self.task_id is not None:
+            out.set(keys.TASK_ID, torch.tensor([self.task_id], dtype=torch.int64))
+        if self.device is not None and self.device.type != "cpu":
+            out = out.to(self.device)
+        return out
+
+    def _apply_shifts(self) -> bool:
+        sim = self._env.sim
+        if self.camera_shift is not None:
+            self.camera_shift.apply(sim.model._model, sim.data._data, self._shift_rng)
+        if self.color_shift is not None:
+            self.color_shift.apply(sim.model._model, self._shift_rng)
+        return self.camera_shift is not None or self.color_shift is not None
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        obs = self._env.reset()
+        rerender = self._guard(self._env)  # a hard reset rebuilt the sim and its render context
+        rerender = self._apply_shifts() or rerender
+        if rerender and self.cameras:
+            obs = self._env._get_observations(force_update=True)
+        self.raw_obs = obs
+        self._elapsed = 0
+        out = self._read_obs(obs, bool(self._env._check_success()))
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(keys.ACTION).detach().cpu().numpy().astype(np.float64)
+        obs, reward, _, _ = self._env.step(action)
+        self.raw_obs = obs
+        self._elapsed += 1
+        success = bool(self._env._check_success())
+        terminated = success and self.terminate_on_success
+        truncated = self._elapsed >= self.horizon and not terminated
+        out = self._read_obs(obs, success)
+        out.set(keys.REWARD, torch.tensor([float(reward)], dtype=torch.float32))
+        out.set(keys.TERMINATED, torch.tensor([terminated]))
+        out.set(keys.TRUNCATED, torch.tensor([truncated]))
+        out.set(keys.DONE, torch.tensor([terminated or truncated]))
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Seed resets: robosuite 1.5 shares ``env.rng`` with its placement samplers and robot init noise,
+        so the generator is reseeded *in place*. The shift knobs draw from a second generator."""
+        if seed is None:
+            return
+        self._env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        self._shift_rng = np.random.default_rng([int(seed), 1])
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Close the robosuite env and free its render context (in its own GL context)."""
+        if self.__dict__.get("is_closed", True) is False:
+            env = self.__dict__.get("_env")
+            ctx = getattr(getattr(env, "sim", None), "_render_context_offscreen", None)
+            if ctx is not None and hasattr(ctx, "_guarded_free"):
+                ctx._guarded_free()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def _rebuild_robosuite_env(kwargs):
+    return RobosuiteEnv(**kwargs)
+
+
+class RobosuiteEnv(RobosuiteWrapper):
+    """A robosuite task as a TorchRL env, built from names (picklable: ``ParallelEnv`` can spawn it).
+
+    Args:
+        task: a robosuite env name (``"Lift"``, ``"PickPlaceCan"``, ... see ``robosuite.ALL_ENVIRONMENTS``).
+        robot: a robosuite robot (``"Panda"``, ``"Sawyer"``, ``"IIWA"``, ``"Jaco"``, ``"Kinova3"``,
+            ``"UR5e"``, ...) or a tuple of robots for two-arm tasks.
+
+    Keyword Args:
+        cameras: camera names rendered each step; ``()`` = no rendering (a fast state-only env).
+        image_size: an int (square) or ``(height, width)``.
+        horizon: truncation horizon; default the task registry's (200 for Lift, 400 for PickPlaceCan, ...).
+        state_keys: robosuite obs keys concatenated into ``("observation", "state")``.
+        image_keys: camera -> key overrides of the camera -> key rule.
+        terminate_on_success: end episodes on success (default False).
+        render_quality: ``"fast"`` (default) or ``"default"``.
+        hard_reset: robosuite's hard reset (rebuild the sim every reset: 2.2 s instead of 0.14 s). Default False.
+        camera_shift: a :class:`~torchrl_skills.envs.shifts.CameraOrbit`.
+        color_shift: a :class:`~torchrl_skills.envs.shifts.ColorRandomizer`.
+        language_instruction: overrides the registry's instruction.
+        task_id: adds an int64 ``"task_id"`` entry of shape (1,).
+        seed: seeds resets and shifts.
+        device: output device.
+        env_kwargs: extra keyword arguments for ``robosuite.make`` (e.g. ``reward_shaping=True``,
+            ``controller_configs=...``).
+
+    Raises:
+        ValueError: an unknown task, robot or camera (the valid names are listed).
+        ImportError: robosuite, or the OpenGL library for rendering, is missing.
+
+    Examples:
+        >>> env = RobosuiteEnv("Lift", cameras=("agentview",), image_size=32, seed=0)  # doctest: +SKIP
+        >>> td = env.reset()  # doctest: +SKIP
+        >>> td["observation", "image"].shape, td["observation", "image"].dtype  # doctest: +SKIP
+        (torch.Size([3, 32, 32]), torch.uint8)
+        >>> td["observation", "state"].shape, td["language_instruction"]  # doctest: +SKIP
+        (torch.Size([9]), 'lift the red cube')
+    """
+
+    def __init__(
+        self,
+        task: str = "Lift",
+        robot: str | Sequence[str] = "Panda",
+        *,
+        cameras: Sequence[str] = DEFAULT_CAMERAS,
+        image_size: int | tuple[int, int] = 84,
+        horizon: int | None = None,
+        state_keys: Sequence[str] | None = None,
+        image_keys: Mapping[str, Any] | None = None,
+        terminate_on_success: bool = False,
+        render_quality: str = "fast",
+        hard_reset: bool = False,
+        camera_shift: CameraOrbit | None = None,
+        color_shift: ColorRandomizer | None = None,
+        language_instruction: str | None = None,
+        task_id: int | None = None,
+        seed: int | None = None,
+        device: Any = "cpu",
+        env_kwargs: Mapping[str, Any] | None = None,
+    ):
+        init_kwargs = dict(locals())
+        for name in ("self", "__class__"):
+            init_kwargs.pop(name, None)
+        if isinstance(cameras, str):
+            cameras = (cameras,)
+        cameras = tuple(cameras)
+        if render_quality not in _RENDER_QUALITIES:
+            raise ValueError(f"render_quality must be one of {_RENDER_QUALITIES}, got {render_quality!r}")
+        env = self._make_robosuite(task, robot, cameras, image_size, hard_reset, dict(env_kwargs or {}), seed)
+        super().__init__(
+            env,
+            image_keys=image_keys,
+            state_keys=state_keys,
+            horizon=horizon,
+            terminate_on_success=terminate_on_success,
+            render_quality=render_quality,
+            camera_shift=camera_shift,
+            color_shift=color_shift,
+            language_instruction=language_instruction,
+            task_id=task_id,
+            seed=seed,
+            device=device,
+        )
+        self._init_kwargs = init_kwargs
+
+    def __reduce__(self):
+        # rebuilt from the constructor arguments in the receiving process (simulator state is not carried)
+        return _rebuild_robosuite_env, (self._init_kwargs,)
+
+    @staticmethod
+    def _make_robosuite(task, robot, cameras, image_size, hard_reset, env_kwargs, seed):
+        robosuite = _import_robosuite()
+        if task not in robosuite.ALL_ENVIRONMENTS:
+            raise ValueError(f"unknown robosuite task {task!r}; valid tasks: {sorted(robosuite.ALL_ENVIRONMENTS)}")
+        robots = [robot] if isinstance(robot, str) else list(robot)
+        bad = [r for r in robots if r not in robosuite.ALL_ROBOTS]
+        if bad:
+            raise ValueError(f"unknown robosuite robot(s) {bad}; valid robots: {sorted(robosuite.ALL_ROBOTS)}")
+        if isinstance(image_size, int):
+            height = width = int(image_size)
+        else:
+            height, width = (int(v) for v in image_size)
+        if height <= 0 or width <= 0:
+            raise ValueError(f"image_size must be positive, got {image_size!r}")
+        if cameras:
+            _gl.check_gl_backend()
+        kwargs = dict(
+            robots=robots[0] if len(robots) == 1 else robots,
+            has_renderer=False,
+            has_offscreen_renderer=bool(cameras),
+            use_camera_obs=bool(cameras),
+            camera_names=list(cameras) if cameras else "agentview",
+            camera_heights=height,
+            camera_widths=width,
+            hard_reset=bool(hard_reset),
+            ignore_done=True,
+            seed=seed,
+        )
+        kwargs.update(env_kwargs)
+        try:
+            return robosuite.make(task, **kwargs)
+        except ValueError as err:
+            if cameras and "is invalid" in str(err):
+                valid = RobosuiteEnv._camera_names(robosuite, task, kwargs["robots"])
+                bad = [c for c in cameras if c not in valid]
+                if bad:
+                    raise ValueError(f"unknown camera(s) {bad} for {task} with {robot}; valid cameras: {valid}") from None
+            raise
+
+    @staticmethod
+    def _camera_names(robosuite, task, robots) -> list[str]:
+        import mujoco
+
+        env = robosuite.make(task, robots=robots, has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False)
+        model = env.sim.model._model
+        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+        env.close()
+        return names
