@@ -1,0 +1,466 @@
+"""Scripted closed-loop experts for robosuite tasks, built from shared skills.
+
+Every task is one :class:`PickPlacePlan`: which object to take, where to hold it (grasp point and
+finger axis in the object's frame) and where to put it. The same state machine runs them all,
+with the skills *reach above -> descend -> grasp -> lift -> carry -> lower -> release -> retreat*:
+
+* the arm action is ``clip(gain * (target - eef), -1, 1)`` on the OSC_POSE position deltas;
+* the orientation servo keeps the gripper pointing down and turns its finger axis onto the
+  object's grasp axis (parallel-jaw symmetry: the nearest of ±axis);
+* while carrying and lowering the target is the *object's* goal position (the eef target is
+  ``eef + goal - object``), so off-centre grasps still land on the goal, and a nut is turned to
+  line up with its peg;
+* if the object slips out of the gripper while lifting or carrying, the machine starts over from
+  *reach above* (closed loop, not a replayed trajectory).
+
+It reads the privileged robosuite observation ``env.raw_obs`` (``<obj>_pos``, ``<obj>_quat``,
+``robot0_eef_pos``, ``robot0_eef_quat``) and static scene facts from ``env.base_env`` (bin
+placement, peg positions, object sizes).
+
+Reference:
+    Zhu et al., "robosuite: A Modular Simulation Framework and Benchmark for Robot Learning" (tasks
+    and OSC_POSE controller).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .base import ScriptedPolicy
+
+__all__ = ["RobosuiteExpert", "PickPlacePlan", "ROBOSUITE_TASKS"]
+
+log = logging.getLogger(__name__)
+
+# phases of the state machine
+REACH, DESCEND, GRASP, LIFT, CARRY, LOWER, RELEASE, RETREAT, HOLD = range(9)
+PHASE_NAMES = ("reach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "hold")
+
+
+def _quat2mat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a robosuite (x, y, z, w) quaternion."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / max(np.linalg.norm(q), 1e-12)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _rotvec(r: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix."""
+    cos = np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-6:
+        return np.zeros(3)
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    norm = np.linalg.norm(axis)
+    if norm < 1e-6:  # angle ~ pi: axis from the symmetric part
+        axis = np.sqrt(np.clip((np.diag(r) + 1) / 2, 0, None))
+        return axis * angle
+    return axis / norm * angle
+
+
+def _horizontal(v: np.ndarray) -> np.ndarray:
+    h = np.array([v[0], v[1], 0.0])
+    n = np.linalg.norm(h)
+    return h / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+
+
+@dataclass
+class PickPlacePlan:
+    """What one task asks of the pick-and-place state machine.
+
+    Args:
+        obj: prefix of the object's entries in ``raw_obs`` (``<obj>_pos``, ``<obj>_quat``).
+        grasp_point: grasp point in the object's frame (m), e.g. a nut's handle.
+        grasp_axes: object-frame directions (3-vectors) the fingers may close along; the one closest
+            (up to sign) to the current finger direction is used.
+        goal: ``fn(base_env, raw_obs) -> xyz`` of the object's position when released, or None to
+            just lift and hold (Lift).
+        carry_z: ``fn(base_env, raw_obs) -> z`` of the object while carrying (or the lift height).
+        place_yaw_period: if set (radians), the object is turned while carrying so that its yaw
+            becomes a multiple of this (a square nut on a square peg: pi / 2).
+        release_clearance: the eef must be this far (m) above the object after releasing.
+    """
+
+    obj: str
+    grasp_point: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    grasp_axes: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+    goal: Callable | None = None
+    carry_z: Callable | None = None
+    place_yaw_period: float | None = None
+    release_clearance: float = 0.12
+
+
+# -------------------------------------------------------------------- tasks
+def _table_z(env) -> float:
+    return float(np.asarray(getattr(env, "table_offset", (0, 0, 0.8)))[2])
+
+
+def _half_height(env, obj_name: str) -> float:
+    """Half the height of a robosuite object (its first contact geom's box/cylinder size)."""
+    model = env.sim.model
+    for obj in list(getattr(env, "objects", [])) + list(getattr(env, "nuts", [])):
+        if obj.name == obj_name:
+            gid = model.geom_name2id(obj.contact_geoms[0])
+            return float(model.geom_aabb[gid][5])
+    return 0.02
+
+
+def _thin_axes(env, obj_name: str, both_if_square: float = 0.1) -> tuple:
+    """Body-frame horizontal direction(s) of an object's thinnest side (where fingers close).
+
+    Mesh geoms are re-framed by MuJoCo, so the box's axes are read from the geom, not the body.
+    Both horizontal axes are returned when the sides differ by less than ``both_if_square``.
+    """
+    model = env.sim.model
+    obj = next(o for o in env.objects if o.name == obj_name)
+    gid = model.geom_name2id(obj.contact_geoms[0])
+    half = np.asarray(model.geom_aabb[gid][3:], dtype=np.float64)
+    rel = _quat2mat(np.roll(np.asarray(model.geom_quat[gid], dtype=np.float64), -1))  # wxyz -> xyzw
+    horiz = [k for k in range(3) if abs(rel[2, k]) < 0.5]  # geom axes lying in the body's xy plane
+    horiz.sort(key=lambda k: half[k])
+    axes = [tuple(rel[:, horiz[0]])]
+    if len(horiz) > 1 and half[horiz[1]] - half[horiz[0]] < both_if_square * half[horiz[0]]:
+        axes.append(tuple(rel[:, horiz[1]]))
+    return tuple(axes)
+
+
+def _pickplace_goal(env, raw):
+    """The point of the object's target bin quadrant nearest the robot, 4.5 cm inside its walls.
+
+    The quadrant is the one ``PickPlace.not_in_bin`` checks; its centre (``target_bin_placements``)
+    is at the edge of the Panda's workspace at carry height, its near corner is not.
+    """
+    i = env.object_id
+    x_low, y_low = float(env.bin2_pos[0]), float(env.bin2_pos[1])
+    if i in (0, 2):
+        x_low -= env.bin_size[0] / 2
+    if i < 2:
+        y_low -= env.bin_size[1] / 2
+    x_high, y_high = x_low + env.bin_size[0] / 2, y_low + env.bin_size[1] / 2
+    margin = 0.045
+    base = np.asarray(env.robots[0].base_pos, dtype=np.float64)
+    x = float(np.clip(base[0], x_low + margin, x_high - margin))
+    y = float(np.clip(base[1], y_low + margin, y_high - margin))
+    z = float(env.bin2_pos[2]) + _half_height(env, env.objects[i].name) + 0.04
+    return np.array([x, y, z])
+
+
+def _pickplace_carry(env, raw):
+    return float(env.bin2_pos[2]) + 0.25
+
+
+def _stack_goal(env, raw):
+    b = np.asarray(raw["cubeB_pos"], dtype=np.float64)
+    return b + np.array([0.0, 0.0, 0.025 + 0.02 + 0.008])
+
+
+def _stack_carry(env, raw):
+    return float(raw["cubeB_pos"][2]) + 0.12
+
+
+def _lift_carry(env, raw):
+    return _table_z(env) + 0.12
+
+
+def _nut_goal(peg: int):
+    def goal(env, raw):
+        body = env.peg1_body_id if peg == 0 else env.peg2_body_id
+        pos = np.array(env.sim.data.body_xpos[body], dtype=np.float64)
+        return np.array([pos[0], pos[1], _table_z(env) + 0.025])
+
+    return goal
+
+
+def _nut_carry(env, raw):
+    # peg tops are at 0.85 + 0.1 m; carry the nut 6 cm above them
+    return 0.95 + 0.06
+
+
+def _plan_lift(env) -> PickPlacePlan:
+    return PickPlacePlan("cube", goal=None, carry_z=_lift_carry)
+
+
+def _plan_stack(env) -> PickPlacePlan:
+    return PickPlacePlan("cubeA", goal=_stack_goal, carry_z=_stack_carry, release_clearance=0.08)
+
+
+def _plan_pickplace(obj: str):
+    def plan(env) -> PickPlacePlan:
+        # tall objects (Cereal, Milk) are held 4.5 cm below their top, so the palm clears it
+        z = max(0.0, _half_height(env, obj) - 0.045)
+        return PickPlacePlan(
+            obj, grasp_point=(0.0, 0.0, z), grasp_axes=_thin_axes(env, obj), goal=_pickplace_goal, carry_z=_pickplace_carry
+        )
+
+    return plan
+
+
+def _plan_nut(obj: str, handle: float, peg: int, period):
+    def plan(env) -> PickPlacePlan:
+        return PickPlacePlan(
+            obj, grasp_point=(handle, 0.0, 0.0), grasp_axes=((0.0, 1.0, 0.0),), goal=_nut_goal(peg), carry_z=_nut_carry,
+            place_yaw_period=period,
+        )
+
+    return plan
+
+
+#: robosuite task name -> plan factory (``fn(base_env) -> PickPlacePlan``).
+ROBOSUITE_TASKS: dict[str, Callable[[object], PickPlacePlan]] = {
+    "Lift": _plan_lift,
+    "Stack": _plan_stack,
+    # Can and Milk have square sections (either axis); Bread (4 x 4.8 cm) and Cereal (3 x 10 cm)
+    # are grasped across their thin side.
+    "PickPlaceCan": _plan_pickplace("Can"),
+    "PickPlaceMilk": _plan_pickplace("Milk"),
+    "PickPlaceBread": _plan_pickplace("Bread"),
+    "PickPlaceCereal": _plan_pickplace("Cereal"),
+    "NutAssemblySquare": _plan_nut("SquareNut", 0.054, 0, np.pi / 2),
+    "NutAssemblyRound": _plan_nut("RoundNut", 0.06, 1, None),
+}
+
+
+class RobosuiteExpert(ScriptedPolicy):
+    """Scripted pick-and-place expert for a robosuite task (see the module docstring).
+
+    Args:
+        env: a :class:`~torchrl_skills.envs.robosuite.RobosuiteEnv` (or a TransformedEnv around one).
+
+    Keyword Args:
+        variation, seed, noise, action_key: see :class:`~torchrl_skills.envs.experts.base.ScriptedPolicy`.
+        task: override the task name (default: ``env.task``).
+
+    Raises:
+        ValueError: a task with no expert (the supported tasks are listed).
+
+    Examples:
+        >>> from torchrl_skills.envs.robosuite import RobosuiteEnv  # doctest: +SKIP
+        >>> env = RobosuiteEnv("Lift", cameras=())  # doctest: +SKIP
+        >>> expert = RobosuiteExpert(env, seed=0)  # doctest: +SKIP
+        >>> td = env.rollout(200, expert, break_when_any_done=True)  # doctest: +SKIP
+        >>> td["action"].shape[-1]  # doctest: +SKIP
+        7
+    """
+
+    #: tolerances (m / rad) of the phase transitions
+    reach_tol = 0.015
+    yaw_tol = 0.08
+    descend_tol = 0.008
+    place_xy_tol = 0.012
+    #: give up on a phase after this many steps (then continue with the next one)
+    phase_timeout = 80
+
+    def __init__(self, env, *, variation=None, seed: int = 0, noise: float = 0.0, action_key=None, task: str | None = None):
+        super().__init__(env, variation=variation, seed=seed, noise=noise, action_key=action_key)
+        self.task = task if task is not None else getattr(self.env, "task", None)
+        if self.task not in ROBOSUITE_TASKS:
+            raise ValueError(
+                f"no robosuite expert for task {self.task!r}; supported tasks: {sorted(ROBOSUITE_TASKS)}"
+            )
+        self._reset_machine()
+
+    # -------------------------------------------------------------- plumbing
+    @property
+    def sim_env(self):
+        return self.env.base_env
+
+    def _sim_step_counter(self) -> int | None:
+        elapsed = getattr(self.env, "_elapsed", None)  # the wrapper's step count (reset with each episode)
+        if elapsed is not None:
+            return int(elapsed)
+        return int(getattr(self.sim_env, "timestep", 0))
+
+    def _reset_machine(self) -> None:
+        self.plan = ROBOSUITE_TASKS[self.task](self.sim_env)
+        self.phase = REACH
+        self.phase_steps = 0
+        self.pause_left = 0
+        self.grip = -1.0
+        self._anchor = None  # fixed eef target of the release/retreat/hold phases
+        self._yaw_goal = None  # finger axis held while carrying
+        self._grasp_rel = None  # object - eef right after grasping
+        self._wobble = np.zeros(3)
+        self._last_obj_z = None
+        self._stall = 0
+        self.regrasps = 0
+
+    def _goto(self, phase: int) -> None:
+        v = self.variation
+        log.debug("expert %s: %s -> %s", self.task, PHASE_NAMES[self.phase], PHASE_NAMES[phase])
+        self.phase = phase
+        self.phase_steps = 0
+        self._stall = 0
+        self._last_obj_z = None
+        if v.pause_prob > 0 and v.pause_steps[1] > 0 and self._rng.random() < v.pause_prob:
+            self.pause_left = int(self._rng.integers(v.pause_steps[0], v.pause_steps[1] + 1))
+
+    # ------------------------------------------------------------- geometry
+    def _object(self, raw):
+        pos = np.asarray(raw[f"{self.plan.obj}_pos"], dtype=np.float64)
+        rot = _quat2mat(raw[f"{self.plan.obj}_quat"])
+        return pos, rot
+
+    def _grasp_point(self, pos, rot) -> np.ndarray:
+        return pos + rot @ np.asarray(self.plan.grasp_point) + np.asarray(self.variation.grasp_offset)
+
+    def _finger_goal(self, rot_obj: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+        """The object grasp axis (horizontal, sign nearest to the current finger axis)."""
+        best, best_dot = None, -np.inf
+        for a in self.plan.grasp_axes:
+            axis = _horizontal(rot_obj @ np.asarray(a, dtype=np.float64))
+            for cand in (axis, -axis):
+                d = float(cand @ fingers)
+                if d > best_dot:
+                    best, best_dot = cand, d
+        return best
+
+    def _orientation_action(self, rot_eef: np.ndarray, finger_goal: np.ndarray) -> tuple[np.ndarray, float]:
+        down = np.array([0.0, 0.0, -1.0])
+        y = finger_goal - (finger_goal @ down) * down
+        y /= np.linalg.norm(y)
+        desired = np.stack([np.cross(y, down), y, down], axis=1)
+        err = _rotvec(desired @ rot_eef.T)
+        yaw_err = float(np.arccos(np.clip(_horizontal(rot_eef[:, 1]) @ y, -1, 1)))
+        return np.clip(2.0 * err, -1.0, 1.0), yaw_err
+
+    # ------------------------------------------------------------------ act
+    def _act(self, raw) -> np.ndarray:
+        plan, v, env = self.plan, self.variation, self.sim_env
+        eef = np.asarray(raw["robot0_eef_pos"], dtype=np.float64)
+        rot_eef = _quat2mat(raw["robot0_eef_quat"])
+        fingers = _horizontal(rot_eef[:, 1])
+        obj, rot_obj = self._object(raw)
+        grasp = self._grasp_point(obj, rot_obj)
+        finger_goal = self._finger_goal(rot_obj, fingers)
+        carry_z = float(plan.carry_z(env, raw)) + v.carry_height
+        self.phase_steps += 1
+
+        if self.pause_left > 0:  # an operator's pause: hold still, keep the gripper as it is
+            self.pause_left -= 1
+            action = np.zeros(7)
+            action[-1] = self.grip
+            return action
+
+        target = eef.copy()
+        free_motion = True
+        if self.phase == REACH:
+            self.grip = -1.0
+            target = grasp + np.array([0.0, 0.0, v.approach_height])
+            rot_act, yaw_err = self._orientation_action(rot_eef, finger_goal)
+            if (np.linalg.norm(target - eef) < self.reach_tol and yaw_err < self.yaw_tol) or self.phase_steps > self.phase_timeout:
+                self._goto(DESCEND)
+        elif self.phase == DESCEND:
+            self.grip = -1.0
+            target = grasp
+            rot_act, _ = self._orientation_action(rot_eef, finger_goal)
+            free_motion = False
+            if np.linalg.norm(target - eef) < self.descend_tol or self.phase_steps > 40:
+                self._goto(GRASP)
+        elif self.phase == GRASP:
+            self.grip = 1.0
+            target = grasp
+            rot_act, _ = self._orientation_action(rot_eef, finger_goal)
+            free_motion = False
+            if self.phase_steps >= v.grasp_steps:
+                self._grasp_rel = rot_eef.T @ (obj - eef)
+                self._yaw_goal = fingers
+                self._goto(LIFT)
+        elif self.phase in (LIFT, CARRY, LOWER):
+            self.grip = 1.0
+            if self._slipped(obj, eef, rot_eef):
+                self.regrasps += 1
+                log.debug("expert %s: object slipped (%s), regrasping", self.task, PHASE_NAMES[self.phase])
+                self._goto(REACH)
+                return self._act_hold(eef, rot_eef, fingers, grip=-1.0)
+            yaw_goal = self._carry_yaw(rot_obj, fingers)
+            rot_act, _ = self._orientation_action(rot_eef, yaw_goal)
+            if self.phase == LIFT:
+                obj_goal = np.array([obj[0], obj[1], carry_z])
+                if plan.goal is None:
+                    obj_goal[:2] = (rot_eef @ self._grasp_rel + eef)[:2]
+                target = eef + obj_goal - obj
+                if abs(obj[2] - carry_z) < 0.02 or self.phase_steps > self.phase_timeout:
+                    if plan.goal is None:
+                        self._anchor = target
+                        self._goto(HOLD)
+                    else:
+                        self._goto(CARRY)
+            elif self.phase == CARRY:
+                goal = np.asarray(plan.goal(env, raw), dtype=np.float64)
+                obj_goal = np.array([goal[0], goal[1], carry_z])
+                target = eef + obj_goal - obj
+                if np.linalg.norm((obj_goal - obj)[:2]) < self.place_xy_tol or self.phase_steps > 2 * self.phase_timeout:
+                    self._goto(LOWER)
+            else:  # LOWER
+                free_motion = False
+                goal = np.asarray(plan.goal(env, raw), dtype=np.float64)
+                xy_err = np.linalg.norm((goal - obj)[:2])
+                obj_goal = goal if xy_err < 2 * self.place_xy_tol else np.array([goal[0], goal[1], obj[2]])
+                target = eef + obj_goal - obj
+                stalled = self._stalled(obj[2])
+                if abs(obj[2] - goal[2]) < 0.008 or stalled or self.phase_steps > self.phase_timeout:
+                    self._anchor = eef.copy()
+                    self._goto(RELEASE)
+        elif self.phase == RELEASE:
+            self.grip = -1.0
+            target = self._anchor
+            rot_act, _ = self._orientation_action(rot_eef, fingers)
+            free_motion = False
+            if self.phase_steps >= max(6, v.grasp_steps // 2):
+                self._anchor = np.array([eef[0], eef[1], obj[2] + plan.release_clearance + 0.02])
+                self._goto(RETREAT)
+        elif self.phase == RETREAT:
+            self.grip = -1.0
+            target = self._anchor
+            rot_act, _ = self._orientation_action(rot_eef, fingers)
+            if np.linalg.norm(target - eef) < self.reach_tol or self.phase_steps > self.phase_timeout:
+                self._goto(HOLD)
+        else:  # HOLD
+            target = self._anchor if self._anchor is not None else eef
+            rot_act, _ = self._orientation_action(rot_eef, fingers)
+            free_motion = False
+
+        pos_act = v.gain * (target - eef)
+        if v.wobble > 0 and free_motion:
+            self._wobble = 0.9 * self._wobble + np.sqrt(1 - 0.81) * self._rng.normal(0, v.wobble, 3)
+            pos_act = pos_act + self._wobble
+        norm = np.abs(pos_act).max()
+        if norm > v.max_speed:
+            pos_act = pos_act * (v.max_speed / norm)
+        return np.concatenate([pos_act, rot_act, [self.grip]])
+
+    def _act_hold(self, eef, rot_eef, fingers, grip: float) -> np.ndarray:
+        rot_act, _ = self._orientation_action(rot_eef, fingers)
+        return np.concatenate([np.zeros(3), rot_act, [grip]])
+
+    def _carry_yaw(self, rot_obj: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+        """Finger axis to hold while carrying: unchanged, or turned so the object's yaw snaps to the period."""
+        period = self.plan.place_yaw_period
+        if period is None or self.phase == LIFT:
+            return fingers
+        yaw = np.arctan2(rot_obj[1, 0], rot_obj[0, 0])
+        delta = (np.round(yaw / period) * period) - yaw
+        c, s = np.cos(delta), np.sin(delta)
+        return np.array([c * fingers[0] - s * fingers[1], s * fingers[0] + c * fingers[1], 0.0])
+
+    def _slipped(self, obj: np.ndarray, eef: np.ndarray, rot_eef: np.ndarray) -> bool:
+        """The object moved away from where it was held (in the gripper's frame)."""
+        if self._grasp_rel is None or self.phase_steps < 4:
+            return False
+        return float(np.linalg.norm(rot_eef.T @ (obj - eef) - self._grasp_rel)) > 0.05
+
+    def _stalled(self, z: float) -> bool:
+        if self._last_obj_z is not None and abs(z - self._last_obj_z) < 5e-4:
+            self._stall += 1
+        else:
+            self._stall = 0
+        self._last_obj_z = z
+        return self._stall >= 4
