@@ -17,7 +17,7 @@ from torchrl_skills import keys
 
 __all__ = [
     "make_episode", "make_dataset", "default_lengths",
-    "write_robomimic_hdf5", "write_libero_hdf5", "rotate_180",
+    "write_robomimic_hdf5", "write_libero_hdf5", "rotate_180", "flip_rows",
 ]
 
 
@@ -129,8 +129,13 @@ def make_dataset(
     return DemoDataset.open(root)
 
 
+def flip_rows(img: np.ndarray) -> np.ndarray:
+    """Reverse the rows of HWC (or THWC) images: OpenGL's bottom-up frames, as robosuite / LIBERO store them."""
+    return np.ascontiguousarray(img[..., ::-1, :, :])
+
+
 def rotate_180(img: np.ndarray) -> np.ndarray:
-    """Rotate HWC (or THWC) images by 180° — how LIBERO / robosuite's OpenGL frames are stored."""
+    """Rotate HWC (or THWC) images by 180° (torchrl ``LiberoEnv`` / OpenVLA convention)."""
     return np.ascontiguousarray(img[..., ::-1, ::-1, :])
 
 
@@ -229,13 +234,13 @@ def write_libero_hdf5(
     (``"opengl"``), ``bddl_file_name``, ``bddl_file_content``, ``env_args`` (JSON), ``num_demos``, ``total``.
     ``data/demo_i``: ``actions`` (T, 7) float64, ``states`` (T, 47) float64, ``robot_states`` (T, 9),
     ``rewards`` / ``dones`` uint8 (last = 1), ``obs/agentview_rgb`` and ``obs/eye_in_hand_rgb``
-    (T, H, W, 3) uint8 stored **upside down** (rotated 180°), ``obs/joint_states`` (T, 7),
+    (T, H, W, 3) uint8 stored **upside down** (rows reversed, OpenGL order), ``obs/joint_states`` (T, 7),
     ``obs/gripper_states`` (T, 2), ``obs/ee_states`` (T, 6), ``obs/ee_pos`` (T, 3), ``obs/ee_ori`` (T, 3).
     No ``next_obs``, no ``mask``.
 
     Returns:
         ``{demo_name: {...}}`` where ``"upright/agentview_rgb"`` / ``"upright/eye_in_hand_rgb"`` hold the
-        images the right way up (what an importer with ``flip_images=True`` must produce) and the other entries
+        images the right way up (what an importer with ``flip_images=True`` must produce, HWC) and the other entries
         hold exactly what is in the file.
     """
     import h5py
@@ -265,8 +270,8 @@ def write_libero_hdf5(
                 "robot_states": np.concatenate([gripper, joint], -1),
                 "rewards": np.zeros(T, dtype=np.uint8),
                 "dones": np.zeros(T, dtype=np.uint8),
-                "obs/agentview_rgb": rotate_180(upright["agentview_rgb"]),
-                "obs/eye_in_hand_rgb": rotate_180(upright["eye_in_hand_rgb"]),
+                "obs/agentview_rgb": flip_rows(upright["agentview_rgb"]),
+                "obs/eye_in_hand_rgb": flip_rows(upright["eye_in_hand_rgb"]),
                 "obs/joint_states": joint,
                 "obs/gripper_states": gripper,
                 "obs/ee_states": rng.standard_normal((T, 6)),
