@@ -12,6 +12,7 @@ from torchrl_skills.envs.registry import TASKS, TaskSpec, get_task, list_tasks, 
 from torchrl_skills.envs.robosuite import RobosuiteEnv, RobosuiteWrapper, camera_keys  # noqa: E402
 from torchrl_skills.envs.shifts import ActionNoise, CameraOrbit, ColorRandomizer, NoisyPolicy, orbit_camera  # noqa: E402
 from torchrl_skills.envs.transforms import make_transforms  # noqa: E402
+from torchrl_skills.envs.metaworld import MetaWorldEnv, MetaWorldWrapper, metaworld_env_names, metaworld_task_specs  # noqa: E402
 
 __all__ = [
     "RobosuiteEnv",
@@ -31,4 +32,8 @@ __all__ = [
     "NoisyPolicy",
     "make_transforms",
     # other helpers add their exports below this line
+    "MetaWorldEnv",
+    "MetaWorldWrapper",
+    "metaworld_env_names",
+    "metaworld_task_specs",
 ]
