@@ -15,3 +15,6 @@ __all__ += [
     "RolloutResult", "frames_to_uint8_hwc", "rollout_episodes", "write_gif", "write_png_strip",
 ]
 # --- paper B selection ---
+from torchrl_skills.evaluation.selection import SeedSelection, mean_stderr, select_checkpoint, select_seeds  # noqa: E402
+
+__all__ += ["SeedSelection", "mean_stderr", "select_checkpoint", "select_seeds"]

@@ -8,3 +8,9 @@ from torchrl_skills.objectives.parameterized_skills import ParameterizedSkillLos
 
 __all__ += ["ParameterizedSkillLoss", "skill_diagnostics"]
 # --- paper B ---
+from torchrl_skills.objectives.beta_vae import BetaVAELoss  # noqa: E402
+from torchrl_skills.objectives.forward_prediction import ForwardPredictionLoss  # noqa: E402
+from torchrl_skills.objectives.gaussian_bc import GaussianBCLoss  # noqa: E402
+from torchrl_skills.objectives.tcn import TCNLoss, sample_tcn_triplets  # noqa: E402
+
+__all__ += ["BetaVAELoss", "ForwardPredictionLoss", "TCNLoss", "sample_tcn_triplets", "GaussianBCLoss"]
