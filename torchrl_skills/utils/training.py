@@ -33,10 +33,16 @@ from typing import Any, Callable, Iterable, Mapping
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_skills import keys
 from torchrl_skills.utils.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from torchrl_skills.utils.run import NullLogger, progress
 
-__all__ = ["fit", "checkpoint_path", "sum_losses", "log_metrics"]
+__all__ = [
+    "fit", "checkpoint_path", "sum_losses", "log_metrics",
+    "DataConfig", "OptimConfig", "LogConfig", "EvalConfig", "open_demos", "epoch_batches",
+    "recurrent_env_transforms", "make_eval_env", "PadObservation", "evaluation_hook", "results_from_history",
+    "resolve_checkpoint",
+]
 
 log = logging.getLogger(__name__)
 
@@ -171,3 +177,311 @@ def fit(
                 **dict(extra_state or {}),
             )
     return {"history": history, "epoch": max(start, epochs), "resumed_from": resumed_from, "ckpt": ckpt}
+
+
+# ====================================================================== recipe building blocks
+# Shared by the pretrain-skills, finetune-skills, train-bc and skills-pipeline recipes (Paper A).
+
+import dataclasses  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+
+
+@dataclass
+class DataConfig:
+    """Which demos to train on."""
+
+    root: str = "runs/skills/demos"
+    """Demo dataset directory (written by collect-demos / DemoWriter)."""
+    tasks: list[str] = field(default_factory=list)
+    """Task names of the dataset's task table to use (empty = all tasks)."""
+    num_demos: int = 0
+    """Use the first N demos of each task (0 = all)."""
+    batch_size: int = 3
+    """Whole episodes per batch (paper: 3 in pretraining, 2 in finetuning)."""
+
+    def __post_init__(self):
+        if self.num_demos < 0:
+            raise ValueError(f"data.num_demos must be >= 0 (0 = all), got {self.num_demos}")
+        if self.batch_size < 1:
+            raise ValueError(f"data.batch_size must be >= 1, got {self.batch_size}")
+        self.tasks = list(self.tasks)
+
+
+@dataclass
+class OptimConfig:
+    """Optimisation, checkpoints and seed."""
+
+    epochs: int = 20
+    """Passes over the demos (paper: 20 pretraining, 20 finetuning)."""
+    lr: float = 3e-4
+    """Adam learning rate (paper: 3e-4)."""
+    weight_decay: float = 0.0
+    """Adam weight decay."""
+    grad_clip: float = 0.0
+    """Max gradient norm (0 = no clipping)."""
+    checkpoint_every: int = 5
+    """Save a checkpoint every N epochs (paper: 5); the last epoch is always saved."""
+    seed: int = 95
+    """Seed of the model init and the data order (paper: 95, 96, 97)."""
+    device: str = "cpu"
+    """Torch device."""
+
+    def __post_init__(self):
+        if self.epochs < 0:
+            raise ValueError(f"optim.epochs must be >= 0, got {self.epochs}")
+        if self.lr <= 0:
+            raise ValueError(f"optim.lr must be > 0, got {self.lr}")
+        if self.checkpoint_every < 1:
+            raise ValueError(f"optim.checkpoint_every must be >= 1, got {self.checkpoint_every}")
+
+
+@dataclass
+class LogConfig:
+    """Where the run writes and how it logs."""
+
+    run_dir: str = "runs/skills/run"
+    """Run directory: config.json, checkpoints/, results.csv, figures."""
+    backend: str = "wandb"
+    """Logger: "wandb" (offline unless WANDB_MODE=online), "csv" or "none"."""
+    project: str = "torchrl_skills"
+    """wandb project."""
+
+    def __post_init__(self):
+        if self.backend not in ("wandb", "csv", "none"):
+            raise ValueError(f"log.backend must be 'wandb', 'csv' or 'none', got {self.backend!r}")
+
+
+@dataclass
+class EvalConfig:
+    """Closed-loop evaluation of a finetuned policy in the real env."""
+
+    task: str = "robosuite/Lift"
+    """Registry name of the env to evaluate in (torchrl_skills.envs.registry)."""
+    dataset_task: str = ""
+    """The task's name in the dataset's task table, for its task_id (empty = same as `task`)."""
+    num_rollouts: int = 20
+    """R rollouts per evaluation (paper: 20)."""
+    every: int = 1
+    """Evaluate after every N finetuning epochs (paper: 1); the last epoch is always evaluated; 0 = never."""
+    max_steps: int = 600
+    """Step limit per rollout (paper: 600)."""
+    cameras: list[str] = field(default_factory=lambda: ["agentview", "robot0_eye_in_hand"])
+    """Cameras the env renders (must match what the model reads; empty = state only)."""
+    image_size: int = 84
+    """Rendered image size (must match the demos)."""
+    object_state_dim: int = 0
+    """Zero-pad the env's object_state to this size, as the demos were (0 = leave it)."""
+    seed: int = 1000
+    """Env seed of the evaluation episodes (the same initial states at every epoch)."""
+    deterministic: bool = True
+    """Act with the mode of each distribution (argmax k, mean z, GMM mode) instead of sampling."""
+
+    def __post_init__(self):
+        if self.num_rollouts < 1:
+            raise ValueError(f"eval.num_rollouts must be >= 1, got {self.num_rollouts}")
+        if self.every < 0 or self.max_steps < 1:
+            raise ValueError(f"eval.every must be >= 0 and eval.max_steps >= 1, got {self.every}, {self.max_steps}")
+        self.cameras = list(self.cameras)
+
+
+def open_demos(cfg: DataConfig, *, tasks: list[str] | None = None):
+    """The :class:`~torchrl_skills.data.DemoDataset` subset a recipe trains on.
+
+    Raises:
+        FileNotFoundError: no dataset at ``cfg.root`` (run ``torchrl-skills collect-demos`` first).
+    """
+    from torchrl_skills.data import DemoDataset
+
+    root = Path(cfg.root)
+    if not root.exists():
+        raise FileNotFoundError(
+            f"no demo dataset at {root}; collect one with `torchrl-skills collect-demos` or set data.root=..."
+        )
+    ds = DemoDataset.open(root)
+    tasks = list(tasks if tasks is not None else cfg.tasks)
+    if tasks:
+        ds = ds.filter(tasks=tasks)
+    if cfg.num_demos:
+        if tasks:
+            from torchrl_skills.data import DemoDataset as _DD  # noqa: F401
+
+            subsets = [ds.first_n(cfg.num_demos, task=t) for t in tasks]
+            keep = sorted(i for s in subsets for i in s.episode_ids)
+            ds = ds.filter(tasks=tasks)
+            ds = _keep_episodes(ds, keep)
+        else:
+            ds = ds.first_n(cfg.num_demos)
+    if ds.num_episodes == 0:
+        raise ValueError(f"{root}: no episodes left for tasks={tasks or 'all'} (tasks here: {[t['name'] for t in ds.metadata['tasks']]})")
+    return ds
+
+
+def _keep_episodes(ds, episode_ids):
+    """The subset of ``ds`` with the given episode ids (first_n per task, unioned)."""
+    ids = torch.as_tensor(ds.episode_ids)
+    keep = torch.isin(ids, torch.as_tensor(list(episode_ids), dtype=ids.dtype))
+    return ds._subset(keep)
+
+
+def epoch_batches(loader) -> Callable[[int], Iterable[TensorDictBase]]:
+    """``batches(epoch)`` for :func:`fit` from an EpisodeLoader: epoch e uses the shuffle seeded with seed + e."""
+
+    def batches(epoch: int):
+        loader.set_epoch(epoch)
+        return loader
+
+    return batches
+
+
+def recurrent_env_transforms(actor) -> list:
+    """The env transforms a recurrent actor needs (InitTracker + the primers of its recurrent states)."""
+    from torchrl.envs import InitTracker
+
+    make = getattr(actor, "make_primers", None)
+    if make is not None:
+        return [make()]
+    from torchrl.modules.utils import get_primers_from_module
+
+    primer = get_primers_from_module(actor, warn=False)
+    return [InitTracker()] + ([primer] if primer is not None else [])
+
+
+def make_eval_env(cfg: EvalConfig, actor, *, task_id: int | None = None):
+    """The evaluation env of ``cfg.task`` with the actor's recurrent transforms appended.
+
+    Success terminates the episode (``terminate_on_success=True``), so successful rollouts stop early.
+    """
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_skills.envs.registry import make_env
+
+    env = make_env(
+        cfg.task, cameras=tuple(cfg.cameras), image_size=cfg.image_size, horizon=cfg.max_steps,
+        terminate_on_success=True, task_id=task_id, seed=cfg.seed,
+    )
+    env = TransformedEnv(env)
+    if cfg.object_state_dim:
+        env.append_transform(PadObservation(keys.OBJECT_STATE, cfg.object_state_dim))
+    for t in recurrent_env_transforms(actor):
+        env.append_transform(t)
+    return env
+
+
+from torchrl.envs.transforms import Transform  # noqa: E402
+
+
+class PadObservation(Transform):
+    """Zero-pad a 1-d observation entry to ``size`` (e.g. object states of different tasks to one width).
+
+    Multitask demos need one schema: robosuite's ``object-state`` is 10-d in Lift, 14-d in PickPlace* and 23-d in
+    Stack, so collection and evaluation envs both pad it to the largest.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_skills import keys
+        >>> t = PadObservation(keys.OBJECT_STATE, 5)
+        >>> t(TensorDict({keys.OBJECT_STATE: torch.ones(2, 3)}, [2]))[keys.OBJECT_STATE].tolist()
+        [[1.0, 1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 1.0, 0.0, 0.0]]
+    """
+
+    def __init__(self, key=keys.OBJECT_STATE, size: int = 0):
+        if size < 1:
+            raise ValueError(f"PadObservation: size must be >= 1, got {size}")
+        super().__init__(in_keys=[key], out_keys=[key])
+        self.size = int(size)
+
+    def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
+        n = obs.shape[-1]
+        if n > self.size:
+            raise ValueError(f"PadObservation: {self.in_keys[0]!r} has {n} dims, more than size={self.size}; raise the size")
+        if n == self.size:
+            return obs
+        return torch.cat([obs, obs.new_zeros(*obs.shape[:-1], self.size - n)], -1)
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        from torchrl.data.tensor_specs import Unbounded
+
+        key = self.in_keys[0]
+        spec = observation_spec[key]
+        observation_spec[key] = Unbounded(shape=(*spec.shape[:-1], self.size), dtype=spec.dtype, device=spec.device)
+        return observation_spec
+
+
+def evaluation_hook(eval_cfg: EvalConfig, make_actor: Callable[[], torch.nn.Module], *, epochs: int, task_id: int | None,
+                    env_factory: Callable | None = None, record_key=None, records: list | None = None):
+    """An ``on_epoch_end`` hook for :func:`fit` that rolls the current policy out ``eval_cfg.num_rollouts`` times.
+
+    Returns ``(hook, close)``; the env is built at the first evaluation and reused (same initial states each time,
+    from ``eval_cfg.seed``). The hook returns ``success_rate`` and ``mean_length`` on evaluated epochs. With
+    ``record_key`` (e.g. ``keys.SKILL_INDEX``), ``records`` is refilled at each evaluation with that entry's
+    per-step values of every rollout (flattened 1-d tensors).
+    """
+    from torchrl_skills.evaluation.rollout import rollout_episodes
+
+    state: dict = {}
+
+    def hook(epoch: int, metrics: dict) -> dict:
+        due = eval_cfg.every > 0 and (epoch % eval_cfg.every == 0 or epoch == epochs)
+        if not due:
+            return {}
+        actor = make_actor()
+        if "env" not in state:
+            state["env"] = env_factory(actor) if env_factory is not None else make_eval_env(eval_cfg, actor, task_id=task_id)
+        res = rollout_episodes(
+            state["env"], actor, eval_cfg.num_rollouts, max_steps=eval_cfg.max_steps, seed=eval_cfg.seed,
+            deterministic=eval_cfg.deterministic, keep_data=record_key is not None,
+        )
+        if record_key is not None and records is not None:
+            records.clear()
+            for td in res.data:
+                value = td.get(record_key, None)
+                if value is not None:
+                    records.append(value.reshape(td.shape[0], -1)[:, 0].cpu())
+        return {"success_rate": res.success_rate, "mean_length": res.mean_length, "num_rollouts": eval_cfg.num_rollouts}
+
+    def close():
+        env = state.pop("env", None)
+        if env is not None and not env.is_closed:
+            env.close()
+
+    return hook, close
+
+
+def results_from_history(history: list[dict], *, method: str, task: str, seed: int, pretrain_epochs: int = -1):
+    """The evaluated epochs of a :func:`fit` history as a :class:`~torchrl_skills.evaluation.ResultsTable`."""
+    from torchrl_skills.evaluation.metrics import ResultsTable
+
+    table = ResultsTable()
+    for h in history:
+        if "success_rate" in h:
+            table.add(method=method, task=task, seed=seed, epoch=int(h["epoch"]), success=float(h["success_rate"]),
+                      num_rollouts=int(h.get("num_rollouts", 0)), pretrain_epochs=pretrain_epochs)
+    return table
+
+
+def resolve_checkpoint(path: str | os.PathLike, epoch: int = 0) -> Path:
+    """A checkpoint file from a file path, or from a run/checkpoint directory (its ``ckpt_<epoch>.pt``, or the latest).
+
+    Raises:
+        FileNotFoundError: nothing matching.
+    """
+    path = Path(path)
+    if path.is_file():
+        return path
+    for d in (path / "checkpoints", path):
+        if d.is_dir():
+            if epoch:
+                p = checkpoint_path(d, epoch)
+                if p.is_file():
+                    return p
+                raise FileNotFoundError(
+                    f"no checkpoint of epoch {epoch} in {d} (found: {sorted(x.name for x in d.glob('ckpt_*.pt'))})"
+                )
+            last = latest_checkpoint(d)
+            if last is not None:
+                return last
+    raise FileNotFoundError(f"no checkpoint at {path} (expected a .pt file or a directory with ckpt_*.pt)")

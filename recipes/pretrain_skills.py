@@ -1,0 +1,218 @@
+"""Pretrain parameterized skills (q, π^K, π^Z, π^A) on multi-task demos with the ELBO of Paper A (Eq. 4).
+
+``torchrl-skills pretrain-skills --preset cpu data.root=runs/skills/demos data.tasks=[Stack,PickPlaceCan]``
+
+Reads a :class:`~torchrl_skills.data.DemoDataset`, trains the skill model on whole padded episodes, and writes
+``<log.run_dir>/checkpoints/ckpt_<epoch>.pt`` every ``optim.checkpoint_every`` epochs (the paper keeps every 5th
+epoch, for finetuning from several pretraining amounts) plus ``config.json``. Re-running the same command resumes
+from the last checkpoint. At the end it plots a Figure-2-style segmentation of a few demos (argmax q(k_t)) to
+``segmentation.png`` and reports how the skills segment the data (mean segment length, usage).
+
+Reference:
+    Gupta et al., "Learning Parameterized Skills from Demonstrations", NeurIPS 2025, Algorithm 1, §4.3, App. C.1.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from torchrl_skills import keys
+from torchrl_skills.utils import make_logger, save_config, seed_everything
+from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, epoch_batches, fit, open_demos
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SkillLossConfig:
+    """Weights and variants of ParameterizedSkillLoss (defaults: Paper A, Appendix C.1)."""
+
+    kl_k_weight: float = 0.1
+    """Weight of KL(q(k) || π^K) (paper: 0.1)."""
+    kl_z_weight: float = 0.01
+    """Weight of the z term (paper: 0.01)."""
+    norm_weight: float = 0.1
+    """Skill-parameter norm penalty (paper: 0.1)."""
+    z_term: str = "kl"
+    """"kl" (Eq. 4) or "mse" (the reference code)."""
+    norm_on: str = "argmax"
+    """Norm penalty on the argmax-q skill's z ("argmax", DEPS) or q-weighted ("expected")."""
+    z_noise_std: float = 0.0
+    """Extra Gaussian noise on z while training (DEPS: 0.01)."""
+
+    def __post_init__(self):
+        if self.z_term not in ("kl", "mse"):
+            raise ValueError(f"loss.z_term must be 'kl' or 'mse', got {self.z_term!r}")
+        if self.norm_on not in ("argmax", "expected"):
+            raise ValueError(f"loss.norm_on must be 'argmax' or 'expected', got {self.norm_on!r}")
+        for name in ("kl_k_weight", "kl_z_weight", "norm_weight", "z_noise_std"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"loss.{name} must be >= 0, got {getattr(self, name)}")
+
+
+def _model_config(**kw):
+    from torchrl_skills.modules.skills import SkillModelConfig
+
+    return SkillModelConfig(**kw)
+
+
+@dataclass
+class PretrainSkillsConfig:
+    """pretrain-skills: multi-task demos in, skill-model checkpoints out."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    """Demos (the pretraining tasks)."""
+    model: object = field(default_factory=_model_config)
+    """SkillModelConfig (sizes, inputs, subpolicy variant)."""
+    loss: SkillLossConfig = field(default_factory=SkillLossConfig)
+    """Loss weights."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    """Epochs, lr, checkpoints, seed."""
+    log: LogConfig = field(default_factory=lambda: LogConfig(run_dir="runs/skills/pretrain"))
+    """Run directory and logger."""
+    segmentation_demos: int = 4
+    """Demos drawn in segmentation.png after training (0 = no figure)."""
+
+    def __post_init__(self):
+        if self.segmentation_demos < 0:
+            raise ValueError(f"segmentation_demos must be >= 0, got {self.segmentation_demos}")
+
+
+def smoke() -> PretrainSkillsConfig:
+    """Seconds: a tiny model, 2 epochs (tests point data.root at a synthetic dataset)."""
+    model = _model_config(
+        num_skills=3, param_dim=2, image_keys=(), state_dim=9, object_state_dim=23, num_tasks=4, task_embed_dim=4,
+        q_hidden=16, q_layers=1, q_head_hidden=(16,), prior_hidden=16, prior_layers=1, prior_head_hidden=(16,),
+        lstm_hidden=16, subpolicy_mlp=(16,), n_components=1,
+    )
+    return PretrainSkillsConfig(
+        data=DataConfig(root="runs/smoke/demos", batch_size=2), model=model,
+        optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1),
+        log=LogConfig(run_dir="runs/smoke/pretrain-skills", backend="none"), segmentation_demos=2,
+    )
+
+
+def cpu() -> PretrainSkillsConfig:
+    """Minutes on a 2-core CPU: state features (proprio + padded object state + task id), K = 6, widths 64."""
+    model = _model_config(
+        num_skills=6, param_dim=2, image_keys=(), state_dim=9, object_state_dim=23, num_tasks=4, task_embed_dim=8,
+        q_hidden=64, q_layers=1, q_head_hidden=(64,), prior_hidden=64, prior_layers=1, prior_head_hidden=(64,),
+        lstm_hidden=64, subpolicy_mlp=(128,), n_components=1,
+    )
+    return PretrainSkillsConfig(
+        data=DataConfig(root="runs/skills/demos", batch_size=4), model=model,
+        optim=OptimConfig(epochs=40, lr=1e-3, checkpoint_every=10, grad_clip=1.0),
+        log=LogConfig(run_dir="runs/skills/pretrain"),
+    )
+
+
+def paper() -> PretrainSkillsConfig:
+    """Paper A's sizes (GPU): two 128-px cameras with ResNet-18, 1024-wide nets, K = 10, Z = 2, 20 epochs, batch 3."""
+    return PretrainSkillsConfig(
+        data=DataConfig(root="runs/skills/demos", batch_size=3), model=_model_config(),
+        optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        log=LogConfig(run_dir="runs/skills/pretrain"),
+    )
+
+
+PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
+
+
+def _check_task_ids(ds, num_tasks: int, where: str) -> None:
+    if num_tasks <= 0:
+        return
+    top = max(ds.episode_task_ids)
+    if top >= num_tasks:
+        raise ValueError(
+            f"{ds.root}: task ids go up to {top} but {where}.num_tasks={num_tasks}; set {where}.num_tasks="
+            f"{len(ds.metadata['tasks'])} (the dataset's task table size)"
+        )
+
+
+def posterior_skill_sequences(model, batch) -> list[torch.Tensor]:
+    """argmax q(k_t | τ) of each (valid part of each) episode of a padded ``[B, T]`` batch."""
+    from torchrl.modules import set_recurrent_mode
+
+    td = batch.copy()
+    with torch.no_grad(), set_recurrent_mode(True):
+        model.encoder(td)
+        model.q(td)
+    idx = td.get(model.q.tensor_keys.logits).argmax(-1)
+    mask = td.get(keys.MASK, None)
+    lengths = mask.sum(-1).tolist() if mask is not None else [td.shape[1]] * td.shape[0]
+    return [idx[b, : int(n)] for b, n in enumerate(lengths)]
+
+
+def segmentation_report(model, ds, run_dir: Path, num_demos: int, name: str = "segmentation.png") -> dict:
+    """Segment up to ``num_demos`` demos (spread over tasks) with q, plot them and return segment statistics."""
+    from torchrl_skills.evaluation.metrics import segment_statistics
+    from torchrl_skills.evaluation.plots import plot_skill_segmentation
+
+    model.eval()
+    all_seqs, titles, frames = [], [], []
+    loader = ds.episode_loader(batch_size=8, shuffle=False)
+    for batch in loader:
+        all_seqs += posterior_skill_sequences(model, batch)
+        names = {t["task_id"]: t["name"] for t in ds.metadata["tasks"]}
+        titles += [f"{names.get(int(t), t)} (demo {int(e)})" for t, e in zip(batch[keys.TASK_ID][:, 0, 0], batch[keys.EPISODE][:, 0])]
+        if keys.IMAGE in batch.keys(True):
+            mask = batch[keys.MASK]
+            frames += [batch[keys.IMAGE][b, : int(mask[b].sum())] for b in range(batch.shape[0])]
+    stats = segment_statistics(all_seqs, num_skills=model.config.num_skills)
+    if num_demos:
+        # one demo per task first, then fill up
+        order, seen = [], set()
+        for i, t in enumerate(titles):
+            task = t.split(" (")[0]
+            if task not in seen:
+                seen.add(task)
+                order.append(i)
+        order += [i for i in range(len(titles)) if i not in order]
+        pick = order[:num_demos]
+        plot_skill_segmentation(
+            [all_seqs[i] for i in pick], run_dir / name, titles=[titles[i] for i in pick],
+            frames=[frames[i] for i in pick] if frames else None, num_skills=model.config.num_skills,
+        )
+    return stats
+
+
+def main(cfg: PretrainSkillsConfig) -> dict:
+    """Pretrain; returns the final epoch's metrics, the checkpoint path and the segmentation statistics."""
+    from torchrl_skills.modules.skills import make_skill_model
+    from torchrl_skills.objectives.parameterized_skills import ParameterizedSkillLoss
+
+    start = time.time()
+    seed_everything(cfg.optim.seed)
+    run_dir = Path(cfg.log.run_dir)
+    save_config(cfg, run_dir / "config.json")
+    ds = open_demos(cfg.data)
+    _check_task_ids(ds, cfg.model.num_tasks, "model")
+    log.info("pretrain-skills: %d episodes, %d steps, tasks %s", ds.num_episodes, ds.num_steps,
+             sorted({t["name"] for t in ds.metadata["tasks"] if t["task_id"] in set(ds.episode_task_ids)}))
+    model = make_skill_model(cfg.model).to(cfg.optim.device)
+    loss = ParameterizedSkillLoss.from_model(model, **dataclasses.asdict(cfg.loss))
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
+    logger = make_logger(cfg.log.backend, run_dir, "pretrain-skills", project=cfg.log.project)
+    out = fit(
+        loss, optimizer, epoch_batches(loader), epochs=cfg.optim.epochs, ckpt_dir=run_dir / "checkpoints",
+        modules={"model": model}, checkpoint_every=cfg.optim.checkpoint_every, logger=logger,
+        grad_clip=cfg.optim.grad_clip or None, desc="pretrain-skills", device=cfg.optim.device,
+        extra_state={"model_config": dataclasses.asdict(cfg.model), "kind": "skills"},
+    )
+    stats = segmentation_report(model, ds, run_dir, cfg.segmentation_demos) if ds.num_episodes else {}
+    last = out["history"][-1] if out["history"] else {}
+    return {
+        "epochs": out["epoch"],
+        "resumed_from": out["resumed_from"],
+        "checkpoint": str(out["ckpt"]),
+        "final": {k: v for k, v in last.items() if isinstance(v, (int, float))},
+        "segments": stats,
+        "segmentation_png": str(run_dir / "segmentation.png") if cfg.segmentation_demos else None,
+        "wall_time_s": round(time.time() - start, 1),
+    }

@@ -1,0 +1,185 @@
+"""Paper A's BC baselines: multitask BC pretraining, finetuning on a held-out task, and BC without pretraining.
+
+``torchrl-skills train-bc --preset cpu stage=pretrain data.tasks=[Stack,PickPlaceCan,PickPlaceMilk]``
+``torchrl-skills train-bc --preset cpu stage=finetune init_from=runs/bc/pretrain data.tasks=[Lift]``
+``torchrl-skills train-bc --preset cpu stage=finetune init_from= method=bc_untrained data.tasks=[Lift]``
+
+The policy is the skill model's encoder on the *full* observation (+ task) → LSTM → GMM + gripper head
+(:func:`~torchrl_skills.modules.bc.make_bc_model`), trained with the masked sequence NLL
+(:class:`~torchrl_skills.objectives.bc.SequenceBCLoss`) on whole episodes. ``stage=pretrain`` trains on the
+multi-task demos and checkpoints every ``optim.checkpoint_every`` epochs; ``stage=finetune`` starts from
+``init_from`` (a checkpoint or run dir; empty = a fresh init, the "BC (untrained)" row of Table 1), trains on the
+held-out task and evaluates closed loop after every ``eval.every`` epochs, writing ``results.csv``.
+
+Reference:
+    Gupta et al., "Learning Parameterized Skills from Demonstrations", NeurIPS 2025, §4.2, Appendix C.2.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from torchrl_skills.modules.bc import BCModelConfig, make_bc_model
+from torchrl_skills.recipes.pretrain_skills import _check_task_ids
+from torchrl_skills.utils import load_checkpoint, make_logger, save_config, seed_everything
+from torchrl_skills.utils.training import (
+    DataConfig, EvalConfig, LogConfig, OptimConfig, epoch_batches, evaluation_hook, fit, open_demos,
+    resolve_checkpoint, results_from_history,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainBCConfig:
+    """train-bc: multitask BC pretraining (stage=pretrain) or finetuning + evaluation (stage=finetune)."""
+
+    stage: str = "pretrain"
+    """"pretrain" (multi-task demos, checkpoints) or "finetune" (one task, rollouts after each epoch)."""
+    init_from: str = ""
+    """stage=finetune: BC pretraining checkpoint or run dir; empty = fresh init ("BC (untrained)")."""
+    init_epoch: int = 0
+    """Which pretraining checkpoint of init_from (0 = the latest)."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """Demos (all pretraining tasks, or the held-out task)."""
+    model: BCModelConfig = field(default_factory=BCModelConfig)
+    """Policy sizes/inputs (used when not loading a checkpoint, which carries its own)."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    """Epochs, lr, checkpoints, seed."""
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    """stage=finetune: rollouts after each epoch."""
+    log: LogConfig = field(default_factory=lambda: LogConfig(run_dir="runs/bc/pretrain"))
+    """Run directory and logger."""
+    method: str = ""
+    """Name in results.csv (default: "bc", or "bc_untrained" without init_from)."""
+
+    def __post_init__(self):
+        if self.stage not in ("pretrain", "finetune"):
+            raise ValueError(f"stage must be 'pretrain' or 'finetune', got {self.stage!r}")
+        if self.stage == "finetune" and not self.data.tasks:
+            raise ValueError("train-bc stage=finetune: set data.tasks=[<held-out task>]")
+        if self.init_from and self.stage == "pretrain":
+            raise ValueError("train-bc: init_from is for stage=finetune (pretraining starts from scratch)")
+
+    @property
+    def method_name(self) -> str:
+        return self.method or ("bc" if self.init_from or self.stage == "pretrain" else "bc_untrained")
+
+
+def _cpu_model() -> BCModelConfig:
+    return BCModelConfig(image_keys=(), state_dim=9, object_state_dim=23, num_tasks=4, task_embed_dim=8,
+                         lstm_hidden=64, head_hidden=(128,), n_components=1)
+
+
+def smoke() -> TrainBCConfig:
+    """Seconds: tiny LSTM, 2 epochs (tests point data.root at a synthetic dataset)."""
+    return TrainBCConfig(
+        data=DataConfig(root="runs/smoke/demos", batch_size=2),
+        model=BCModelConfig(image_keys=(), state_dim=9, object_state_dim=23, num_tasks=4, task_embed_dim=4,
+                            lstm_hidden=16, head_hidden=(16,), n_components=1),
+        optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1),
+        eval=EvalConfig(task="robosuite/Lift", num_rollouts=2, max_steps=10, cameras=[], object_state_dim=23, every=2),
+        log=LogConfig(run_dir="runs/smoke/train-bc", backend="none"),
+    )
+
+
+def cpu() -> TrainBCConfig:
+    """Minutes on a 2-core CPU: the same state features and widths as the skills cpu preset."""
+    return TrainBCConfig(
+        data=DataConfig(root="runs/skills/demos", batch_size=4), model=_cpu_model(),
+        optim=OptimConfig(epochs=40, lr=1e-3, checkpoint_every=10, grad_clip=1.0),
+        eval=EvalConfig(task="robosuite/Lift", num_rollouts=8, max_steps=120, cameras=[], object_state_dim=23, every=5),
+        log=LogConfig(run_dir="runs/bc/pretrain"),
+    )
+
+
+def paper() -> TrainBCConfig:
+    """Paper A: ResNet-18 on two cameras, LSTM 1024, GMM head, 20 epochs at lr 3e-4 (batch 3 / 2 in finetuning)."""
+    return TrainBCConfig(
+        data=DataConfig(root="runs/skills/demos", batch_size=3), model=BCModelConfig(),
+        optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        eval=EvalConfig(task="robosuite/Lift", num_rollouts=20, max_steps=600, image_size=128, every=1),
+        log=LogConfig(run_dir="runs/bc/pretrain"),
+    )
+
+
+PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
+
+
+def load_bc_model(path, epoch: int = 0, device="cpu"):
+    """Rebuild the BC actor of a train-bc checkpoint; returns (actor, payload)."""
+    ckpt = resolve_checkpoint(path, epoch)
+    payload = torch.load(ckpt, map_location=device, weights_only=False)
+    if payload.get("kind") != "bc" or "model_config" not in payload:
+        raise ValueError(f"{ckpt} is not a train-bc checkpoint (kind={payload.get('kind')!r})")
+    actor = make_bc_model(BCModelConfig(**payload["model_config"])).to(device)
+    load_checkpoint(ckpt, {"model": actor}, restore_rng=False, map_location=device)
+    return actor, payload | {"path": str(ckpt)}
+
+
+def main(cfg: TrainBCConfig) -> dict:
+    """Train (and, for stage=finetune, evaluate) the BC baseline; returns metrics and success per epoch."""
+    from torchrl_skills.evaluation.plots import plot_success_curve
+    from torchrl_skills.objectives.bc import SequenceBCLoss
+
+    start = time.time()
+    seed_everything(cfg.optim.seed)
+    run_dir = Path(cfg.log.run_dir)
+    save_config(cfg, run_dir / "config.json")
+    payload: dict = {}
+    if cfg.init_from:
+        actor, payload = load_bc_model(cfg.init_from, cfg.init_epoch, cfg.optim.device)
+        model_cfg = BCModelConfig(**payload["model_config"])
+    else:
+        model_cfg = cfg.model
+        actor = make_bc_model(model_cfg).to(cfg.optim.device)
+    seed_everything(cfg.optim.seed)
+    ds = open_demos(cfg.data)
+    _check_task_ids(ds, model_cfg.num_tasks, "model")
+    loss = SequenceBCLoss(actor, gripper_dim=-1 if model_cfg.gripper else None)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
+    task_name = cfg.eval.dataset_task or (cfg.data.tasks[0] if cfg.data.tasks else "")
+    logger = make_logger(cfg.log.backend, run_dir, f"train-bc-{cfg.stage}", project=cfg.log.project)
+    hook, close = None, (lambda: None)
+    if cfg.stage == "finetune":
+        hook, close = evaluation_hook(cfg.eval, lambda: actor, epochs=cfg.optim.epochs, task_id=ds.task_id(task_name))
+    try:
+        out = fit(
+            loss, optimizer, epoch_batches(loader), epochs=cfg.optim.epochs, ckpt_dir=run_dir / "checkpoints",
+            modules={"model": actor}, checkpoint_every=cfg.optim.checkpoint_every, logger=logger,
+            grad_clip=cfg.optim.grad_clip or None, on_epoch_end=hook, desc=f"train-bc {cfg.stage}",
+            device=cfg.optim.device, extra_state={"model_config": dataclasses.asdict(model_cfg), "kind": "bc"},
+        )
+    finally:
+        close()
+    last = out["history"][-1] if out["history"] else {}
+    result = {
+        "method": cfg.method_name,
+        "stage": cfg.stage,
+        "epochs": out["epoch"],
+        "resumed_from": out["resumed_from"],
+        "checkpoint": str(out["ckpt"]),
+        "train": {k: v for k, v in last.items() if isinstance(v, (int, float))},
+    }
+    if cfg.stage == "finetune":
+        table = results_from_history(out["history"], method=cfg.method_name, task=task_name, seed=cfg.optim.seed,
+                                     pretrain_epochs=int(payload.get("epoch", 0)))
+        table.to_csv(run_dir / "results.csv")
+        if len(table):
+            plot_success_curve(table, run_dir / "success_curve.png", title=f"{cfg.method_name} on {task_name}")
+        success = {r.epoch: r.success for r in table.records}
+        result.update(
+            task=task_name, seed=cfg.optim.seed, pretrained=payload.get("path"),
+            success_by_epoch=success,
+            mean_success=sum(success.values()) / len(success) if success else float("nan"),
+            final_success=success[max(success)] if success else float("nan"),
+            results_csv=str(run_dir / "results.csv"),
+        )
+    result["wall_time_s"] = round(time.time() - start, 1)
+    return result
