@@ -185,6 +185,8 @@ class RobosuiteWrapper(_EnvWrapper):
         self.task_id = None if task_id is None else int(task_id)
         self._shift_rng = np.random.default_rng(seed)
         self.raw_obs: dict[str, np.ndarray] = {}
+        #: what the shift knobs drew at the last reset (camera_yaw / camera_pitch in degrees, colors).
+        self.shift_params: dict[str, Any] = {}
         self._elapsed = 0
         if env is not None:
             kwargs["env"] = env
@@ -329,11 +331,26 @@ class RobosuiteWrapper(_EnvWrapper):
 
     def _apply_shifts(self) -> bool:
         sim = self._env.sim
+        params: dict[str, Any] = {}
         if self.camera_shift is not None:
-            self.camera_shift.apply(sim.model._model, sim.data._data, self._shift_rng)
+            params["camera_yaw"], params["camera_pitch"] = self.camera_shift.apply(sim.model._model, sim.data._data, self._shift_rng)
         if self.color_shift is not None:
-            self.color_shift.apply(sim.model._model, self._shift_rng)
-        return self.camera_shift is not None or self.color_shift is not None
+            params["colors"] = self.color_shift.apply(sim.model._model, self._shift_rng)
+        self.shift_params = params
+        return bool(params)
+
+    def render_images(self) -> TensorDictBase:
+        """Re-render every camera at the current simulator state (no step), with the env's keys and layout.
+
+        Returns:
+            a TensorDict of uint8 ``(3, H, W)`` images (empty for a state-only env).
+        """
+        out = TensorDict({}, batch_size=[])
+        if self.cameras:
+            obs = self._env._get_observations(force_update=True)
+            for cam, key in self.image_keys.items():
+                out.set(key, self._read_image(obs[f"{cam}_image"]))
+        return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         obs = self._env.reset()
@@ -364,7 +381,11 @@ class RobosuiteWrapper(_EnvWrapper):
 
     def _set_seed(self, seed: int | None) -> None:
         """Seed resets: robosuite 1.5 shares ``env.rng`` with its placement samplers and robot init noise,
-        so the generator is reseeded *in place*. The shift knobs draw from a second generator."""
+        so the generator is reseeded *in place*. The shift knobs draw from a second generator.
+
+        Model-level draws (e.g. Lift's cube size) happen when robosuite builds the model, so they follow
+        the constructor's ``seed`` (and, with ``hard_reset=True``, every reset's).
+        """
         if seed is None:
             return
         self._env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state

@@ -26,13 +26,18 @@ from torchrl.envs.transforms import Transform
 __all__ = ["orbit_camera", "camera_target", "CameraOrbit", "ColorRandomizer", "ActionNoise", "NoisyPolicy"]
 
 
-def _raw(obj):
-    """The raw mujoco struct behind robosuite's MjModel / MjData wrappers."""
-    for attr in ("_model", "_data"):
-        inner = getattr(obj, attr, None)
-        if inner is not None:
-            return inner
-    return obj
+def _raw_model(model):
+    """The raw ``mujoco.MjModel`` behind robosuite's wrapper (or ``model`` itself)."""
+    import mujoco
+
+    return model if isinstance(model, mujoco.MjModel) else model._model
+
+
+def _raw_data(data):
+    """The raw ``mujoco.MjData`` behind robosuite's wrapper (or ``data`` itself)."""
+    import mujoco
+
+    return data if isinstance(data, mujoco.MjData) else data._data
 
 
 def _camera_id(model, camera: str | int) -> int:
@@ -67,7 +72,7 @@ def camera_target(model, data, camera: str | int) -> np.ndarray:
     """
     import mujoco
 
-    model, data = _raw(model), _raw(data)
+    model, data = _raw_model(model), _raw_data(data)
     cid = _camera_id(model, camera)
     pos = data.cam_xpos[cid].copy()
     forward = -data.cam_xmat[cid].reshape(3, 3)[:, 2]
@@ -108,7 +113,7 @@ def orbit_camera(model, data, camera: str | int, yaw_deg: float, pitch_deg: floa
     """
     import mujoco
 
-    model, data = _raw(model), _raw(data)
+    model, data = _raw_model(model), _raw_data(data)
     cid = _camera_id(model, camera)
     mujoco.mj_forward(model, data)
     target = camera_target(model, data, cid) if target is None else np.asarray(target, dtype=np.float64)
@@ -190,11 +195,21 @@ class CameraOrbit:
         rng = np.random.default_rng() if rng is None else rng
         return _sample(self.yaw, rng), _sample(self.pitch, rng)
 
+    def restore(self, model, data) -> None:
+        """Put the camera back where it was before this knob first touched ``model``."""
+        import mujoco
+
+        model, data = _raw_model(model), _raw_data(data)
+        if self._model is model:
+            cid = _camera_id(model, self.camera)
+            model.cam_pos[cid], model.cam_quat[cid] = self._base[0], self._base[1]
+            mujoco.mj_forward(model, data)
+
     def apply(self, model, data, rng: np.random.Generator | None = None) -> tuple[float, float]:
         """Restore the original pose, then orbit by freshly drawn angles. Returns (yaw, pitch)."""
         import mujoco
 
-        model, data = _raw(model), _raw(data)
+        model, data = _raw_model(model), _raw_data(data)
         cid = _camera_id(model, self.camera)
         if self._model is not model:
             mujoco.mj_forward(model, data)
@@ -267,7 +282,7 @@ class ColorRandomizer:
         """
         import mujoco
 
-        model = _raw(model)
+        model = _raw_model(model)
         out: dict[str, np.ndarray] = {}
         if self.bodies is None and self.geoms is None:
             for g in range(model.ngeom):
@@ -296,9 +311,16 @@ class ColorRandomizer:
             out[name] = np.array([gid])
         return out
 
+    def restore(self, model) -> None:
+        """Put back the colours (and materials) ``model`` had before this knob first touched it."""
+        model = _raw_model(model)
+        if self._model is model:
+            geom_rgba, geom_matid, mat_rgba, _ = self._base
+            model.geom_rgba[:], model.geom_matid[:], model.mat_rgba[:] = geom_rgba, geom_matid, mat_rgba
+
     def apply(self, model, rng: np.random.Generator | None = None) -> dict[str, tuple[float, float, float]]:
         """Restore the original colours, then draw new ones. Returns target name -> rgb."""
-        model = _raw(model)
+        model = _raw_model(model)
         rng = np.random.default_rng() if rng is None else rng
         if self._model is not model:
             self._model = model
