@@ -140,5 +140,5 @@ def make_transforms(
         if random_shift:
             transforms.append(RandomShift(random_shift, in_keys=image_keys, seed=seed))
     if state_keys and state_keys != [out_key]:
-        transforms.append(CatTensors(in_keys=state_keys, out_key=out_key, del_keys=False))
+        transforms.append(CatTensors(in_keys=state_keys, out_key=out_key, del_keys=False, sort=False))
     return Compose(*transforms)
