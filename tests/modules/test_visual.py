@@ -89,3 +89,35 @@ def test_encoder_module_keys():
     assert default.in_keys == [keys.IMAGE] and default.out_keys == [keys.LATENT]
     with pytest.raises(TypeError, match="nn.Module"):
         make_encoder_module(lambda x: x)
+
+
+def test_make_visual_encoder_kinds(tmp_path):
+    from torchrl_skills.modules import FitVidEncoder, make_visual_encoder
+
+    torch.manual_seed(0)
+    fit = make_visual_encoder("fitvid", preset="smoke", image_size=84, variational=True)
+    assert isinstance(fit, FitVidEncoder) and fit.variational and fit.image_size == 84
+    assert make_visual_encoder("resnet18", preset="smoke", latent_dim=12).latent_dim == 12
+    path = _r3m_file(tmp_path, R3MEncoder(resize=None).convnet)
+    r3m = make_visual_encoder("r3m", checkpoint=path, r3m_resize=None)
+    assert r3m.latent_dim == 512
+    with pytest.raises(ValueError, match="needs checkpoint"):
+        make_visual_encoder("r3m")
+    with pytest.raises(ValueError, match="kind="):
+        make_visual_encoder("vit")
+    with pytest.raises(ValueError, match="only available for kind='fitvid'"):
+        make_visual_encoder("resnet18", variational=True)
+    with pytest.raises(ValueError, match="preset="):
+        make_visual_encoder(preset="huge")
+
+
+def test_precompute_latents_matches_eval_forward():
+    from torchrl_skills.modules import make_visual_encoder, precompute_latents
+
+    torch.manual_seed(0)
+    enc = make_visual_encoder("fitvid", preset="smoke")
+    images = torch.randint(0, 256, (3, 5, 3, 64, 64), dtype=torch.uint8)
+    z = precompute_latents(enc, images, batch_size=4)
+    assert enc.training  # mode restored
+    enc.eval()
+    torch.testing.assert_close(z, enc(images))

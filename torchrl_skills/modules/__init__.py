@@ -27,10 +27,14 @@ __all__ += ["BCModelConfig", "make_bc_model", "make_bc_actor", "bc_primers", "BC
 from torchrl_skills.modules.decoders import FitVidDecoder  # noqa: E402
 from torchrl_skills.modules.fitvid import FITVID_PRESETS, FitVidBlock, FitVidEncoder, SqueezeExcite, to_float_image  # noqa: E402
 from torchrl_skills.modules.policies import LOC_KEY, POLICY_PRESETS, SCALE_KEY, GaussianMLP, make_gaussian_policy  # noqa: E402
-from torchrl_skills.modules.visual import R3MEncoder, ResNet18Encoder, load_r3m_state_dict, make_encoder_module  # noqa: E402
+from torchrl_skills.modules.visual import (  # noqa: E402
+    ENCODER_KINDS, R3MEncoder, ResNet18Encoder, load_r3m_state_dict, make_encoder_module, make_visual_encoder,
+    precompute_latents,
+)
 
 __all__ += [
     "FITVID_PRESETS", "FitVidBlock", "FitVidEncoder", "FitVidDecoder", "SqueezeExcite", "to_float_image",
     "ResNet18Encoder", "R3MEncoder", "load_r3m_state_dict", "make_encoder_module",
+    "ENCODER_KINDS", "make_visual_encoder", "precompute_latents",
     "POLICY_PRESETS", "LOC_KEY", "SCALE_KEY", "GaussianMLP", "make_gaussian_policy",
 ]

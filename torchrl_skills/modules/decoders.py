@@ -1,12 +1,15 @@
 """Image decoders for the reconstruction and forward-prediction objectives.
 
 :class:`FitVidDecoder` mirrors :class:`~torchrl_skills.modules.fitvid.FitVidEncoder`
-without any encoder-decoder skip connection (Paper B, Appendix A.1): a linear map
-from the latent (optionally concatenated with a conditioning vector, e.g. the
-actions of an action-conditioned forward model) to the smallest feature map, then
-per stage a nearest-neighbour upsampling to the encoder's matching resolution, a
-3x3 convolution and ``blocks_per_stage`` FitVid blocks, and a final
-BN -> Swish -> conv3x3 -> sigmoid giving per-pixel means in ``[0, 1]``.
+without any encoder-decoder skip connection (Paper B, Appendix A.1). A linear map
+takes the latent (optionally concatenated with a conditioning vector, e.g. the
+actions of an action-conditioned forward model) to the encoder's last feature map;
+then, stage by stage in reverse, ``blocks_per_stage`` FitVid blocks at that
+stage's width and resolution, a nearest-neighbour upsampling to the previous
+stage's resolution, and a 3x3 convolution to the previous stage's width (the
+mirror of the encoder's stride-2 convolution). After the last upsampling to the
+input resolution, BN -> Swish -> conv3x3 -> sigmoid gives per-pixel means in
+``[0, 1]``.
 
 Reference:
     Paper B, §3 (beta-VAE decoder p_theta(I | z)) and Appendix A.1.
@@ -71,19 +74,15 @@ class FitVidDecoder(nn.Module):
         rev = tuple(reversed(widths))
         self._base = (rev[0], sizes[-1], sizes[-1])
         self.fc = nn.Linear(latent_dim + cond_dim, rev[0] * sizes[-1] ** 2)
-        # stage s upsamples from sizes[-1-s] to sizes[-2-s]
+        # stage s runs blocks at width rev[s] and resolution sizes[-1-s], then upsamples to sizes[-2-s]
+        # and maps to width rev[s+1] (the last stage goes to the output head instead)
         self._up_sizes = list(reversed(sizes[:-1]))
-        outs = list(rev[1:]) + [rev[-1]]
-        stages = []
-        prev = rev[0]
-        for w in outs:
-            layers = [nn.Conv2d(prev, w, 3, padding=1)]
-            layers += [FitVidBlock(w, se_reduction=se_reduction) for _ in range(blocks_per_stage)]
-            stages.append(nn.Sequential(*layers))
-            prev = w
-        self.stages = nn.ModuleList(stages)
-        self.out_norm = nn.BatchNorm2d(prev)
-        self.out_conv = nn.Conv2d(prev, out_channels, 3, padding=1)
+        self.stages = nn.ModuleList(
+            nn.Sequential(*[FitVidBlock(w, se_reduction=se_reduction) for _ in range(blocks_per_stage)]) for w in rev
+        )
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, padding=1) for a, b in zip(rev[:-1], rev[1:]))
+        self.out_norm = nn.BatchNorm2d(rev[-1])
+        self.out_conv = nn.Conv2d(rev[-1], out_channels, 3, padding=1)
 
     def forward(self, latent: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
         if latent.shape[-1] != self.latent_dim:
@@ -97,7 +96,9 @@ class FitVidDecoder(nn.Module):
             raise ValueError("FitVidDecoder built with cond_dim=0 got a condition; build it with cond_dim=<size>")
         batch = latent.shape[:-1]
         h = self.fc(latent.reshape(-1, latent.shape[-1])).view(-1, *self._base)
-        for size, stage in zip(self._up_sizes, self.stages):
-            h = stage(F.interpolate(h, size=(size, size), mode="nearest"))
+        for s, (size, stage) in enumerate(zip(self._up_sizes, self.stages)):
+            h = F.interpolate(stage(h), size=(size, size), mode="nearest")
+            if s < len(self.convs):
+                h = self.convs[s](h)
         out = torch.sigmoid(self.out_conv(F.silu(self.out_norm(h))))
         return out.reshape(*batch, self.out_channels, self.image_size, self.image_size)

@@ -36,14 +36,17 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_skills import keys
-from torchrl_skills.modules.fitvid import to_float_image
+from torchrl_skills.modules.fitvid import FITVID_PRESETS, FitVidEncoder, to_float_image
 
 __all__ = [
+    "ENCODER_KINDS",
     "R3M_PREFIX",
     "R3MEncoder",
     "ResNet18Encoder",
     "load_r3m_state_dict",
     "make_encoder_module",
+    "make_visual_encoder",
+    "precompute_latents",
 ]
 
 logger = logging.getLogger(__name__)
@@ -262,3 +265,80 @@ def make_encoder_module(
     if not isinstance(encoder, nn.Module):
         raise TypeError(f"encoder must be an nn.Module, got {type(encoder).__name__}")
     return TensorDictModule(encoder, in_keys=[in_key], out_keys=[out_key])
+
+
+#: Encoder kinds :func:`make_visual_encoder` builds.
+ENCODER_KINDS = ("fitvid", "resnet18", "r3m")
+
+
+def make_visual_encoder(
+    kind: str = "fitvid",
+    *,
+    preset: str = "cpu",
+    image_size: int = 64,
+    variational: bool = False,
+    latent_dim: int | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    r3m_arch: str = "resnet18",
+    r3m_resize: int | None = 224,
+) -> nn.Module:
+    """Builds one of Paper B's image encoders; every result has a ``latent_dim`` attribute.
+
+    Keyword Args:
+        kind (str): ``"fitvid"`` (pretrained by our objectives, or left random for the random-CNN
+            reference), ``"resnet18"`` (torchvision, random init) or ``"r3m"`` (local R3M weights).
+        preset (str): ``FITVID_PRESETS`` entry for ``fitvid`` sizes (``"smoke"``, ``"cpu"``, ``"paper"``);
+            its ``latent_dim`` is also the default projection size of ``resnet18``.
+        image_size (int): square input size (``fitvid`` only; the ResNets pool globally).
+        variational (bool): ``fitvid`` only: add the posterior head (beta-VAE / forward prediction).
+        latent_dim (int or None): override the latent size (``r3m``: adds a projection).
+        checkpoint (path or None): ``r3m`` only: the R3M checkpoint file (required for ``r3m``).
+        r3m_arch (str), r3m_resize (int or None): see :class:`R3MEncoder`.
+
+    Examples:
+        >>> make_visual_encoder("fitvid", preset="smoke").latent_dim
+        16
+        >>> make_visual_encoder("resnet18", preset="smoke").latent_dim
+        16
+    """
+    if preset not in FITVID_PRESETS:
+        raise ValueError(f"preset={preset!r}; expected one of {sorted(FITVID_PRESETS)}")
+    sizes = dict(FITVID_PRESETS[preset])
+    if latent_dim is not None:
+        sizes["latent_dim"] = latent_dim
+    if kind == "fitvid":
+        return FitVidEncoder(**sizes, image_size=image_size, variational=variational)
+    if variational:
+        raise ValueError(f"variational=True is only available for kind='fitvid', got kind={kind!r}")
+    if kind == "resnet18":
+        return ResNet18Encoder(latent_dim=sizes["latent_dim"])
+    if kind == "r3m":
+        if checkpoint is None:
+            raise ValueError("kind='r3m' needs checkpoint=<path to R3M's model.pt> (nothing is downloaded)")
+        return R3MEncoder(checkpoint=checkpoint, arch=r3m_arch, resize=r3m_resize, latent_dim=latent_dim)
+    raise ValueError(f"kind={kind!r}; expected one of {ENCODER_KINDS}")
+
+
+@torch.no_grad()
+def precompute_latents(encoder: nn.Module, images: torch.Tensor, *, batch_size: int = 256) -> torch.Tensor:
+    """Encodes ``images [N, C, H, W]`` (or ``[*B, C, H, W]``) in eval mode, in chunks; returns ``[*B, D]``.
+
+    For the ``frozen`` mode, where the encoder never changes, this turns BC into training on
+    fixed latents. The encoder's train/eval mode is restored afterwards.
+
+    Examples:
+        >>> enc = make_visual_encoder("fitvid", preset="smoke")
+        >>> precompute_latents(enc, torch.zeros(5, 2, 3, 64, 64, dtype=torch.uint8), batch_size=4).shape
+        torch.Size([5, 2, 16])
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    batch = images.shape[:-3]
+    flat = images.reshape(-1, *images.shape[-3:])
+    was_training = encoder.training
+    encoder.eval()
+    try:
+        out = torch.cat([encoder(flat[i:i + batch_size]) for i in range(0, flat.shape[0], batch_size)])
+    finally:
+        encoder.train(was_training)
+    return out.reshape(*batch, out.shape[-1])
