@@ -108,8 +108,12 @@ def test_resume_complete_dataset_appends(tmp_path):
     torch.testing.assert_close(ds.episode(1)[keys.IMAGE], make_episode(2, seed=1)[keys.IMAGE])
 
 
+@pytest.mark.slow
 def test_killed_process_leaves_resumable_dataset(tmp_path):
-    """A real SIGKILL after two episodes: the dataset is marked incomplete, never silently truncated."""
+    """A real SIGKILL after two episodes: the dataset is marked incomplete, never silently truncated.
+
+    Slow because a fresh interpreter imports torchrl; the in-process variant above runs by default.
+    """
     root = tmp_path / "ds"
     code = (
         "import os, signal\n"

@@ -15,7 +15,7 @@ from torchrl_skills import keys
 from torchrl_skills.data.transforms import AttachLanguage
 from torchrl_skills.data.writer import CHUNKS_DIR, STORAGE_DIR, read_metadata
 
-__all__ = ["DemoDataset", "EpisodeLoader", "EpisodeSliceSampler"]
+__all__ = ["DemoDataset", "DemoStorage", "EpisodeLoader", "EpisodeSliceSampler"]
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +47,29 @@ class EpisodeSliceSampler(SliceSampler):
         return self._bounds
 
 
+class DemoStorage(TensorStorage):
+    """A read-only :class:`~torchrl.data.TensorStorage` over a (memmap) TensorDict with a faster gather.
+
+    Sampled indices are gathered with one ``torch.index_select`` per entry on plain tensor views of the memory map
+    (zero-copy), which copies whole rows; TensorDict's advanced indexing of ``MemoryMappedTensor`` leaves with a
+    ``[B, L]`` index is about 2x slower for pixel rows.
+    """
+
+    def __init__(self, storage: TensorDictBase, **kwargs) -> None:
+        plain = storage.apply(lambda x: x.as_subclass(torch.Tensor) if isinstance(x, torch.Tensor) else x)
+        super().__init__(plain, **kwargs)
+
+    def get(self, index):  # noqa: D102
+        if isinstance(index, tuple) and len(index) == 1:
+            index = index[0]  # SliceSampler's batch_time layout hands one index tensor per storage dim
+        if isinstance(index, torch.Tensor) and not index.dtype == torch.bool and index.ndim >= 1:
+            flat = index.reshape(-1).to(torch.long)
+            shape = index.shape
+            return self._storage.apply(lambda x: torch.index_select(x, 0, flat).unflatten(0, shape),
+                                       batch_size=shape)
+        return super().get(index)
+
+
 class _EnsureMask(Transform):
     """Add an all-True ``keys.MASK`` when the sampler wrote none (``strict_length=True`` windows are all full)."""
 
@@ -63,7 +86,7 @@ class EpisodeLoader:
     """Iterate over whole episodes in batches, padded to the longest episode of each batch.
 
     Each batch is a TensorDict ``[B, T_max]`` with every stored entry, ``keys.MASK`` (bool ``[B, T_max]``, False on
-    padding; padded steps are zeros), the stored ``keys.IS_INIT`` (True at t = 0 only) and ``keys.LANGUAGE``.
+    padding; padded steps are zeros except ``keys.TASK_ID``, which repeats the episode's), the stored ``keys.IS_INIT`` (True at t = 0 only) and ``keys.LANGUAGE``.
     Every episode appears exactly once per pass; with ``shuffle=True`` pass ``e`` uses the permutation seeded
     with ``seed + e``, so iteration is reproducible and differs between epochs. The last batch may be smaller
     unless ``drop_last=True``.
@@ -122,9 +145,12 @@ class EpisodeLoader:
         first = ds._storage[starts[0]:starts[0] + 1]
         out = first.apply(lambda x: torch.zeros((B, T) + x.shape[1:], dtype=x.dtype), batch_size=[B, T])
         mask = torch.zeros(B, T, dtype=torch.bool)
+        task_ids = out.get(keys.TASK_ID, default=None)
         for i, (s, n) in enumerate(zip(starts, lengths)):
             out[i, :n] = ds._storage[s:s + n]
             mask[i, :n] = True
+            if task_ids is not None and n < T:
+                task_ids[i, n:] = task_ids[i, 0]  # padding keeps the episode's task (and language)
         out.set(keys.MASK, mask)
         out = self._language(out)
         if self.device.type != "cpu":
@@ -421,7 +447,7 @@ class DemoDataset:
         )
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
         return TensorDictReplayBuffer(
-            storage=TensorStorage(self._storage),
+            storage=DemoStorage(self._storage),
             sampler=sampler,
             batch_size=batch_size * slice_len,
             transform=self._transform(transform, device),

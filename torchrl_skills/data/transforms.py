@@ -5,7 +5,7 @@ from typing import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
-from tensordict import NonTensorStack, TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDictBase
 from torchrl.envs.transforms import Transform
 
 from torchrl_skills import keys
@@ -131,12 +131,22 @@ class AttachLanguage(Transform):
             return tensordict
         if ids.shape[-1:] == (1,) and ids.ndim > tensordict.batch_dims:
             ids = ids.squeeze(-1)
-        try:
-            strings = [self.languages[int(i)] for i in ids.reshape(-1).tolist()]
-        except KeyError as err:
-            raise KeyError(f"AttachLanguage: task id {err.args[0]} is not in the task table {sorted(self.languages)}") from None
-        nested = _nest(strings, list(tensordict.batch_size))
-        tensordict.set(self.out_keys[0], NonTensorStack.from_list(nested) if tensordict.batch_dims else strings[0])
+        missing = set(ids.unique().tolist()) - set(self.languages)
+        if missing:
+            raise KeyError(f"AttachLanguage: task ids {sorted(missing)} are not in the task table {sorted(self.languages)}")
+        bs = tensordict.batch_size
+        if tensordict.batch_dims == 0:
+            tensordict.set_non_tensor(self.out_keys[0], self.languages[int(ids)])
+            return tensordict
+        rows = ids.reshape(bs[0], -1)
+        if tensordict.batch_dims >= 2 and bool((rows == rows[:, :1]).all()):
+            # one instruction per row (windows, episodes): B objects broadcast over the time dims, not B * T
+            value = torch.stack([NonTensorData(self.languages[i], batch_size=bs[1:], device=tensordict.device)
+                                 for i in rows[:, 0].tolist()])
+        else:
+            strings = [self.languages[i] for i in ids.reshape(-1).tolist()]
+            value = NonTensorStack.from_list(_nest(strings, list(bs)))
+        tensordict.set(self.out_keys[0], value)
         return tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:  # noqa: D102

@@ -1,0 +1,159 @@
+"""Batch-sampling throughput: our memmap demo dataset vs reading the same windows from HDF5 with h5py.
+
+A batch is 32 windows x 50 steps of two 84x84 uint8 cameras, plus actions and proprio. The memmap side uses
+``DemoDataset.window_buffer`` (TensorStorage over the memmap, SliceSampler, ``batch_time`` layout). The HDF5 side
+reads the same (episode, start) windows with h5py slicing (``f["data/demo_i/obs/<cam>"][s:s + 50]``), the access
+pattern of robomimic's ``SequenceDataset`` without in-memory caching, from an uncompressed file and (unless
+``--no-gzip``) from a gzip-compressed copy (as robomimic's ``dataset_states_to_obs --compress`` writes). Both read from
+a warm page cache (the files were just written); the figures are per batch, medians over ``--iters`` batches.
+
+    python benchmarks/bench_sampling.py [--episodes 40] [--length 120] [--iters 30] [--no-gzip] [--dir /tmp/x]
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from torchrl_skills import keys
+from torchrl_skills.data import DemoDataset, DemoWriter, export_robomimic
+from torchrl_skills.testing import make_episode
+
+CAMS = {keys.IMAGE: "agentview_image", keys.WRIST_IMAGE: "robot0_eye_in_hand_image"}
+
+
+def smooth_frames(T: int, seed: int) -> torch.Tensor:
+    """Camera-like uint8 frames [T, 3, 84, 84]: a slowly drifting low-frequency scene plus mild noise.
+
+    Random noise would be incompressible, which flatters gzip HDF5; these compress roughly like rendered frames.
+    """
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(1, 3, 6, 6, generator=g)
+    drift = torch.rand(1, 3, 6, 6, generator=g) - 0.5
+    t = torch.linspace(0, 1, T).view(T, 1, 1, 1)
+    low = torch.nn.functional.interpolate(base + t * drift, size=(84, 84), mode="bicubic", align_corners=False)
+    noise = torch.randint(-1, 2, (T, 3, 84, 84), generator=g)
+    return (low.clamp(0, 1) * 255 + noise).clamp(0, 255).to(torch.uint8)
+
+
+def build(root: Path, episodes: int, length: int) -> DemoDataset:
+    with DemoWriter(root / "ds", metadata={"env": "bench"}) as w:
+        for i in range(episodes):
+            td = make_episode(length, image_keys=(), seed=i)
+            for j, key in enumerate(CAMS):
+                td.set(key, smooth_frames(length, seed=2 * i + j))
+            w.add_episode(td, task="bench")
+    return DemoDataset.open(root / "ds")
+
+
+def gzip_copy(src: Path, dst: Path) -> None:
+    with h5py.File(src) as fi, h5py.File(dst, "w") as fo:
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                comp = "gzip" if obj.ndim == 4 else None  # level 4, h5py's automatic chunk shape
+                fo.create_dataset(name, data=obj[()], compression=comp)
+        fi.visititems(visit)
+        for k, v in fi["data"].attrs.items():
+            fo["data"].attrs[k] = v
+        for demo in fi["data"]:
+            for k, v in fi["data"][demo].attrs.items():
+                fo["data"][demo].attrs[k] = v
+
+
+def h5_batch(f, windows, L: int):
+    """Read windows [(episode, start)] like robomimic's SequenceDataset (h5py slices, pad by repeating the last)."""
+    out = {name: [] for name in (*CAMS.values(), "actions", "robot0_joint_pos", "robot0_gripper_qpos")}
+    for ep, s in windows:
+        g = f[f"data/demo_{ep}"]
+        T = int(g.attrs["num_samples"])
+        e = min(s + L, T)
+        for name in out:
+            arr = g[name if name == "actions" else f"obs/{name}"][s:e]
+            if e - s < L:
+                arr = np.concatenate([arr, np.repeat(arr[-1:], L - (e - s), 0)], 0)
+            out[name].append(arr)
+    batch = {k: torch.from_numpy(np.stack(v)) for k, v in out.items()}
+    for name in CAMS.values():
+        batch[name] = batch[name].permute(0, 1, 4, 2, 3).contiguous()  # HWC -> CHW, as the memmap stores
+    return batch
+
+
+def timeit(fn, iters: int, warmup: int = 3) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=40)
+    p.add_argument("--length", type=int, default=120)
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--slice-len", type=int, default=50)
+    p.add_argument("--iters", type=int, default=30)
+    p.add_argument("--no-gzip", dest="gzip", action="store_false", help="skip the gzip-compressed HDF5 copy")
+    p.add_argument("--dir", type=str, default=None, help="work directory (default: a temp dir, removed after)")
+    args = p.parse_args()
+    torch.manual_seed(0)
+    work = Path(args.dir or tempfile.mkdtemp(prefix="bench_sampling_"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        t0 = time.perf_counter()
+        ds = build(work, args.episodes, args.length)
+        t_build = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        h5 = export_robomimic(ds, work / "demos.hdf5", image_keys=CAMS)
+        t_export = time.perf_counter() - t0
+        files = {"hdf5 (uncompressed)": h5}
+        if args.gzip:
+            gz = work / "demos_gzip.hdf5"
+            gzip_copy(h5, gz)
+            files["hdf5 (gzip)"] = gz
+        B, L = args.batch, args.slice_len
+        sizes = ", ".join(f"{p.stat().st_size / 2**20:.0f} MiB {label}" for label, p in files.items())
+        print(f"dataset: {ds.num_episodes} episodes x {args.length} steps, 2 x 3x84x84 uint8 "
+              f"({sum(f.stat().st_size for f in (work / 'ds' / 'storage').rglob('*.memmap')) / 2**20:.0f} MiB memmap, "
+              f"{sizes}; hdf5 also holds next_obs images); written in {t_build:.1f} s, exported in {t_export:.1f} s")
+        print(f"batch: {B} windows x {L} steps; median over {args.iters} batches (warm page cache), "
+              f"torch threads={torch.get_num_threads()}")
+        rb = ds.window_buffer(batch_size=B, slice_len=L, seed=0)
+        sample = rb.sample()
+        assert sample[keys.IMAGE].shape == (B, L, 3, 84, 84)
+        mm = timeit(rb.sample, args.iters)
+        results = {"memmap window_buffer (batch_time)": mm}
+        lengths = dict(zip(ds.episode_ids, ds.episode_lengths))
+        gen = np.random.default_rng(0)
+
+        def windows():
+            eps = gen.choice(ds.episode_ids, size=B)
+            return [(int(e), int(gen.integers(0, max(lengths[int(e)] - L, 0) + 1))) for e in eps]
+
+        for label, path in files.items():
+            with h5py.File(path, "r") as f:
+                batch = h5_batch(f, windows(), L)
+                assert batch["agentview_image"].shape == (B, L, 3, 84, 84)
+                results[f"h5py slices, {label}"] = timeit(lambda: h5_batch(f, windows(), L), args.iters)
+        base = statistics.median(mm)
+        print(f"{'reader':45s} {'ms/batch':>9s} {'batches/s':>10s} {'vs memmap':>10s}")
+        for label, times in results.items():
+            med = statistics.median(times)
+            print(f"{label:45s} {med * 1e3:9.1f} {1 / med:10.1f} {med / base:9.2f}x")
+    finally:
+        if args.dir is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
