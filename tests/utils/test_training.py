@@ -1,0 +1,83 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ToyVLAEnv, TransformedEnv
+
+from torchrl_skills import keys
+from torchrl_skills.utils.training import (
+    PadObservation, checkpoint_path, fit, resolve_checkpoint, results_from_history, sum_losses,
+)
+
+
+class _Quadratic(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(3))
+
+    def forward(self, td):
+        noise = torch.randn(3) * 0.1  # consumes the RNG, so resume must restore it
+        return TensorDict({"loss_sq": ((self.w - td["x"] + noise) ** 2).mean(), "metric": self.w.sum().detach()}, [])
+
+
+def _batches(epoch):
+    g = torch.Generator().manual_seed(epoch)
+    return [TensorDict({"x": torch.randn(4, 3, generator=g)}, [4]) for _ in range(3)]
+
+
+def _run(ckpt_dir, epochs, hook=None):
+    torch.manual_seed(0)
+    model = _Quadratic()
+    opt = torch.optim.Adam(model.parameters(), lr=0.1)
+    out = fit(model, opt, _batches, epochs=epochs, ckpt_dir=ckpt_dir, modules={"m": model}, on_epoch_end=hook)
+    return model, out
+
+
+def test_fit_resumes_after_kill_exactly(tmp_path):
+    full, _ = _run(tmp_path / "a", 4)
+
+    class Killed(RuntimeError):
+        pass
+
+    def kill_at_3(epoch, metrics):
+        if epoch == 3:
+            raise Killed
+        return {"success_rate": 0.5}
+
+    with pytest.raises(Killed):
+        _run(tmp_path / "b", 4, hook=kill_at_3)
+    assert checkpoint_path(tmp_path / "b", 2).is_file() and not checkpoint_path(tmp_path / "b", 3).is_file()
+    resumed, out = _run(tmp_path / "b", 4)
+    assert out["resumed_from"] == 2 and out["epoch"] == 4
+    assert [h["epoch"] for h in out["history"]] == [1, 2, 3, 4]
+    assert out["history"][0]["success_rate"] == 0.5  # history of the killed run survives
+    assert torch.allclose(resumed.w, full.w)
+    # a finished run does nothing more
+    again, out2 = _run(tmp_path / "b", 4)
+    assert out2["resumed_from"] == 4 and torch.allclose(again.w, full.w)
+    assert resolve_checkpoint(tmp_path / "b") == checkpoint_path(tmp_path / "b", 4)
+    assert resolve_checkpoint(tmp_path / "b", 2) == checkpoint_path(tmp_path / "b", 2)
+    table = results_from_history(out["history"][:2], method="m", task="t", seed=1)
+    assert [r.epoch for r in table.records] == [1, 2]
+
+
+def test_fit_errors(tmp_path):
+    model = _Quadratic()
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    with pytest.raises(ValueError, match="yielded no batch"):
+        fit(model, opt, lambda e: [], epochs=1, ckpt_dir=tmp_path, modules={"m": model})
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        fit(model, opt, _batches, epochs=1, ckpt_dir=tmp_path, modules={"m": model}, checkpoint_every=0)
+    with pytest.raises(KeyError, match="no 'loss_"):
+        sum_losses(TensorDict({"x": torch.zeros(())}, []))
+    with pytest.raises(FileNotFoundError, match="epoch 7"):
+        _run(tmp_path / "c", 1)
+        resolve_checkpoint(tmp_path / "c", 7)
+
+
+def test_pad_observation_in_env():
+    env = TransformedEnv(ToyVLAEnv(action_dim=2, state_dim=4), PadObservation(keys.STATE, 6))
+    td = env.rollout(3)
+    assert td[keys.STATE].shape == (3, 6) and (td[keys.STATE][:, 4:] == 0).all()
+    assert env.observation_spec[keys.STATE].shape == (6,)
+    with pytest.raises(ValueError, match="more than size=2"):
+        TransformedEnv(ToyVLAEnv(action_dim=2, state_dim=4), PadObservation(keys.STATE, 2)).reset()
