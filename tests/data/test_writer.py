@@ -61,6 +61,19 @@ def test_task_table_and_language(tmp_path):
     assert keys.LANGUAGE not in ds.td.keys()
 
 
+def test_collector_style_episode_language_nested(tmp_path):
+    """Non-tensor language at the root and under "next" (as env rollouts carry it) goes to the task table."""
+    td = make_episode(4, seed=0, language="pick up the can", next_pixels=True)
+    td.set_non_tensor(("next", keys.LANGUAGE), "pick up the can")
+    with DemoWriter(tmp_path / "ds") as w:
+        w.add_episode(td)
+        w.add_episode(make_episode(2, seed=1))
+    ds = DemoDataset.open(tmp_path / "ds")
+    assert ds.tasks[0] == {"name": "pick up the can", "language": "pick up the can"}
+    assert ds.tasks[1]["name"] == "default" and ds.episode_task_ids == [0, 1]
+    assert ("next", keys.LANGUAGE) not in ds.td.keys(True) and keys.LANGUAGE not in ds.td.keys()
+
+
 def test_close_extra_metadata_and_failure_success(tmp_path):
     root = tmp_path / "ds"
     w = DemoWriter(root, metadata={"noise": 0.2})

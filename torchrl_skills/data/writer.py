@@ -280,6 +280,8 @@ class DemoWriter:
         T = td.batch_size[0]
         if T == 0:
             raise ValueError("episode is empty (batch_size [0]); expected at least one step")
+        if td.device is not None and td.device.type != "cpu":
+            td = td.cpu()
         # drop non-tensor entries (language lives in the task table) and ("next", pixels)
         drop = []
         for key, value in td.items(include_nested=True, leaves_only=True, is_leaf=lambda cls: True):
