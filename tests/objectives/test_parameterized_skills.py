@@ -204,7 +204,7 @@ def test_diagnostics_on_known_sequences():
     z = torch.zeros(2, 6, 2)
     z[0, 3:] = 1.0
     d = skill_diagnostics(k, z, mask, 4)
-    assert d["segment_length"].item() == pytest.approx((3.0 + 4.0) / 2)
+    assert d["segment_length"].item() == pytest.approx(10 / 3)  # 10 valid steps in 3 runs
     assert torch.allclose(d["skill_usage"], torch.tensor([3, 3, 4, 0]) / 10.0)
     assert d["skills_used"].item() == 3
     assert d["z_step_std"].item() == pytest.approx(0.25)  # row 0: std 0.5 in each dim, row 1: 0

@@ -55,6 +55,8 @@ __all__ = [
     "POSTERIOR_LOC",
     "POSTERIOR_SCALE",
     "POSTERIOR_SET_INDEX",
+    "POSTERIOR_INDEX",
+    "POSTERIOR_PARAM",
     "PRIOR_LOGITS",
     "PRIOR_LOC",
     "PRIOR_SCALE",
@@ -90,6 +92,9 @@ POSTERIOR_LOC = (keys.POSTERIOR, *keys.SKILL_LOC)
 POSTERIOR_SCALE = (keys.POSTERIOR, *keys.SKILL_SCALE)
 #: Which of the n parameter sets each step uses (int64 [*B, T]).
 POSTERIOR_SET_INDEX = (keys.POSTERIOR, "skill", "set_index")
+#: argmax_k q(k_t) and the posterior mean z of that skill (written by :meth:`SkillModel.infer_skills`).
+POSTERIOR_INDEX = (keys.POSTERIOR, *keys.SKILL_INDEX)
+POSTERIOR_PARAM = (keys.POSTERIOR, *keys.SKILL_PARAM)
 #: π^K / π^Z outputs.
 PRIOR_LOGITS = (keys.PRIOR, *keys.SKILL_LOGITS)
 PRIOR_LOC = (keys.PRIOR, *keys.SKILL_LOC)
@@ -898,6 +903,29 @@ class SkillModel(nn.Module):
     @property
     def networks(self) -> dict:
         return {"encoder": self.encoder, "q": self.q, "pi_k": self.pi_k, "pi_z": self.pi_z, "pi_a": self.pi_a}
+
+    def infer_skills(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Segments ``[B, T]`` demos with q (e.g. for the Figure-2 plot); no sampling.
+
+        Runs the encoder and q, then writes ``POSTERIOR_INDEX`` = argmax_k q(k_t) (int64 [B, T]) and
+        ``POSTERIOR_PARAM`` = the posterior mean z of that skill ([B, T, Z]). Wrap in ``torch.no_grad()`` for
+        evaluation.
+
+        Examples:
+            >>> from torchrl_skills.testing.nets import tiny_skill_batch, tiny_skill_config
+            >>> model = make_skill_model(tiny_skill_config())
+            >>> td = model.infer_skills(tiny_skill_batch(2, 5, config=model.config))
+            >>> td[POSTERIOR_INDEX].shape, td[POSTERIOR_PARAM].shape
+            (torch.Size([2, 5]), torch.Size([2, 5, 2]))
+        """
+        self.encoder(tensordict)
+        self.q(tensordict)
+        qk = self.q.tensor_keys
+        idx = tensordict.get(qk.logits).argmax(-1)
+        loc = tensordict.get(qk.loc)
+        tensordict.set(POSTERIOR_INDEX, idx)
+        tensordict.set(POSTERIOR_PARAM, loc.gather(-2, idx[..., None, None].expand(*idx.shape, 1, loc.shape[-1])).squeeze(-2))
+        return tensordict
 
 
 def make_skill_model(cfg: SkillModelConfig | None = None) -> SkillModel:

@@ -52,8 +52,8 @@ def skill_diagnostics(
     """Detached segmentation statistics of a ``[B, T]`` skill sequence (argmax k) and its ``[B, T, Z]`` z.
 
     Returns ``skill_usage`` ([K] fraction of valid steps per skill), ``skill_usage_entropy`` (nats),
-    ``skills_used`` (skills with > 1 % of steps), ``segment_length`` (mean steps between changes of k, per
-    episode), ``z_step_std`` (std of the used z over the valid steps of an episode, averaged),
+    ``skills_used`` (skills with > 1 % of steps), ``segment_length`` (valid steps per run of one skill, pooled over
+    episodes), ``z_step_std`` (std of the used z over the valid steps of an episode, averaged),
     ``degenerate_switching`` (1.0 if segment_length < switch_threshold: a new skill at almost every step) and
     ``degenerate_constant`` (1.0 if one skill covers more than constant_threshold of the steps).
 
@@ -73,7 +73,8 @@ def skill_diagnostics(
         lengths = mask.sum(-1).to(torch.float32)
         segments = changed.sum(-1).to(torch.float32) + 1.0
         has = lengths > 0
-        seg_len = (lengths[has] / segments[has]).mean() if has.any() else torch.zeros(())
+        # pooled over episodes (total valid steps / total segments), as evaluation.segment_statistics
+        seg_len = lengths[has].sum() / segments[has].sum() if has.any() else torch.zeros(())
         m = mask.unsqueeze(-1).to(z_used.dtype)
         cnt = m.sum(1).clamp_min(1.0)
         mean = (z_used * m).sum(1) / cnt
