@@ -37,6 +37,18 @@ def _env_steps(env, n: int, actions: torch.Tensor) -> float:
     return n / (time.perf_counter() - t)
 
 
+def _inner_steps(env, n: int, actions: torch.Tensor) -> float:
+    """Our ``_step`` alone (MetaWorld step + building the output), without torchrl's step machinery."""
+    td = env.reset()
+    t = time.perf_counter()
+    for i in range(n):
+        if env._elapsed >= env.horizon:
+            td = env.reset()
+        td["action"] = actions[i]
+        env._step(td)
+    return n / (time.perf_counter() - t)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--task", default="pick-place-v3")
@@ -58,14 +70,17 @@ def main() -> None:
     raw = ALL_V3_ENVIRONMENTS[args.task]()
     raw.set_task(_make_variations(args.task, False, 0)[0])
     env = MetaWorldEnv(args.task, cameras=(), seed=0)
-    raw_rates, env_rates = [], []
+    raw_rates, env_rates, inner_rates = [], [], []
     for _ in range(args.rounds):
         raw_rates.append(_raw_steps(raw, args.steps, actions))
         env_rates.append(_env_steps(env, args.steps, actions_t))
-    r, e = statistics.median(raw_rates), statistics.median(env_rates)
+        inner_rates.append(_inner_steps(env, args.steps, actions_t))
+    r, e, i = (statistics.median(x) for x in (raw_rates, env_rates, inner_rates))
     print(f"[state only] raw metaworld step(): {r:8.1f} steps/s  ({1e3 / r:.3f} ms/step)")
-    print(f"[state only] MetaWorldEnv.step_and_maybe_reset: {e:8.1f} steps/s  ({1e3 / e:.3f} ms/step)")
-    print(f"[state only] wrapper overhead: {100 * (r / e - 1):.1f}% time per step (median of {args.rounds} rounds)")
+    print(f"[state only] MetaWorldWrapper._step (our code + metaworld): {i:8.1f} steps/s  ({1e3 / i:.3f} ms/step)")
+    print(f"[state only] env.step_and_maybe_reset (+ torchrl machinery): {e:8.1f} steps/s  ({1e3 / e:.3f} ms/step)")
+    print(f"[state only] overhead of our _step over raw: {100 * (r / i - 1):.1f}% time per step")
+    print(f"[state only] overhead of step_and_maybe_reset over raw: {100 * (r / e - 1):.1f}% time per step")
 
     # ---------------------------------------------------------------- reset time
     n_reset = 20
@@ -80,23 +95,33 @@ def main() -> None:
     env.close()
 
     # ---------------------------------------------------------------- frames
-    for quality in ("default", "fast"):
-        for size in (64, 128):
-            env = MetaWorldEnv(args.task, cameras=("corner",), image_size=size, render_quality=quality, seed=0)
-            env.reset()
-            env.render_camera("corner")
-            t = time.perf_counter()
-            for _ in range(args.frames):
-                env.render_camera("corner")
-            ms = 1e3 * (time.perf_counter() - t) / args.frames
-            print(f"[render] corner {size}x{size} quality={quality}: {ms:.1f} ms/frame")
-            env.close()
-    fast = MetaWorldEnv(args.task, cameras=("corner",), render_quality="fast", seed=0)
-    slow = MetaWorldEnv(args.task, cameras=("corner",), render_quality="default", seed=0)
-    a, b = fast.reset()["observation", "image"], slow.reset()["observation", "image"]
-    print(f"[render] fast vs default 64x64 frame: mean |diff| {(a.float() - b.float()).abs().mean():.2f}/255")
-    for e in (fast, slow):
-        e.close()
+    # both qualities live side by side and are timed in alternating blocks, so load spikes hit both
+    for size in (64, 128):
+        envs = {
+            q: MetaWorldEnv(args.task, cameras=("corner",), image_size=size, render_quality=q, seed=0)
+            for q in ("default", "fast")
+        }
+        times = {q: [] for q in envs}
+        for q, e in envs.items():
+            e.reset()
+        for _ in range(max(1, args.frames // 10)):
+            for q, e in envs.items():
+                e.render_camera("corner")  # context switch outside the timed block
+                t = time.perf_counter()
+                for _ in range(10):
+                    e.render_camera("corner")
+                times[q].append((time.perf_counter() - t) / 10)
+        for q in envs:
+            print(f"[render] corner {size}x{size} quality={q}: {1e3 * statistics.median(times[q]):.1f} ms/frame")
+        print(
+            f"[render] {size}x{size} default / fast: {statistics.median(times['default']) / statistics.median(times['fast']):.1f}x"
+        )
+        if size == 64:
+            a = torch.from_numpy(envs["fast"].render_camera("corner")).float()
+            b = torch.from_numpy(envs["default"].render_camera("corner")).float()
+            print(f"[render] fast vs default 64x64 frame: mean |diff| {(a - b).abs().mean():.2f}/255")
+        for e in envs.values():
+            e.close()
 
     # ---------------------------------------------------------------- full step with one 64x64 camera
     env = MetaWorldEnv(args.task, cameras=("corner",), seed=0)

@@ -328,6 +328,11 @@ def _env_name_of(env) -> str | None:
     return None
 
 
+def _flag(value: bool) -> torch.Tensor:
+    """A fresh bool tensor of shape (1,) (from_numpy: ~4x cheaper than torch.tensor([value]))."""
+    return torch.from_numpy(np.array([bool(value)]))
+
+
 def _check_image_size(image_size) -> tuple[int, int]:
     if isinstance(image_size, (int, np.integer)):
         h = w = int(image_size)
@@ -615,24 +620,41 @@ class MetaWorldWrapper(_EnvWrapper):
             raise ValueError(f"camera {camera!r} is not rendered by this env; cameras={list(self.cameras)}.")
         return self._render(camera).permute(1, 2, 0).numpy()
 
-    def _read_obs(self, raw: np.ndarray, success: bool) -> TensorDict:
+    def _read_obs(self, raw: np.ndarray, success: bool, extra: dict | None = None) -> TensorDict:
+        # built with _new_unsafe (no per-entry validation): this runs every step, next to a ~1 ms physics step
         state, obj = self._split_obs(raw)
-        out = TensorDict(
-            {
-                keys.LANGUAGE: self.language_instruction,
-                keys.SUCCESS: torch.tensor([success], dtype=torch.bool),
-            },
-            batch_size=[],
-        )
-        out[keys.STATE] = torch.from_numpy(state)
-        out[keys.OBJECT_STATE] = torch.from_numpy(obj)
+        observation = {keys.STATE[1]: torch.from_numpy(state), keys.OBJECT_STATE[1]: torch.from_numpy(obj)}
+        root = {keys.SUCCESS: _flag(success)}
+        others = []
         for cam in self.cameras:
-            out[self.image_keys[cam]] = self._render(cam)
+            key, image = self.image_keys[cam], self._render(cam)
+            if isinstance(key, tuple) and len(key) == 2 and key[0] == keys.OBSERVATION:
+                observation[key[1]] = image
+            else:
+                others.append((key, image))
         if self.task_id is not None:
-            out[keys.TASK_ID] = torch.tensor([self.task_id], dtype=torch.int64)
-        if self.device is not None and self.device != torch.device("cpu"):
+            root[keys.TASK_ID] = torch.from_numpy(np.array([self.task_id], dtype=np.int64))
+        if extra:
+            root.update(extra)
+        root[keys.OBSERVATION] = TensorDict._new_unsafe(observation, batch_size=torch.Size([]))
+        root[keys.LANGUAGE] = self._language_data()
+        out = TensorDict._new_unsafe(root, batch_size=torch.Size([]))
+        for key, image in others:
+            out.set(key, image)
+        if self.device is not None and self.device.type != "cpu":
             out = out.to(self.device)
         return out
+
+    def _language_data(self):
+        # one NonTensorData shared by every step's output (3x cheaper than set_non_tensor each step);
+        # rebuilt if language_instruction is reassigned
+        from tensordict import NonTensorData
+
+        cached = self.__dict__.get("_language_cache")
+        if cached is None or cached[0] != self.language_instruction:
+            cached = (self.language_instruction, NonTensorData(self.language_instruction, batch_size=[]))
+            self._language_cache = cached
+        return cached[1]
 
     def _apply_shifts(self) -> None:
         if self.camera_shift is None and self.color_shift is None:
@@ -667,12 +689,13 @@ class MetaWorldWrapper(_EnvWrapper):
         success = bool(info["success"])
         terminated = success and self.terminate_on_success
         truncated = self._elapsed >= self.horizon and not terminated
-        out = self._read_obs(self._fill_goal(obs), success=success)
-        out[keys.REWARD] = torch.tensor([float(reward)], dtype=torch.float32)
-        out[keys.TERMINATED] = torch.tensor([terminated])
-        out[keys.TRUNCATED] = torch.tensor([truncated])
-        out[keys.DONE] = torch.tensor([terminated or truncated])
-        return out
+        extra = {
+            keys.REWARD: torch.from_numpy(np.array([reward], dtype=np.float32)),
+            keys.TERMINATED: _flag(terminated),
+            keys.TRUNCATED: _flag(truncated),
+            keys.DONE: _flag(terminated or truncated),
+        }
+        return self._read_obs(self._fill_goal(obs), success=success, extra=extra)
 
     # ------------------------------------------------------------------ lifetime
     def close(self, *, raise_if_closed: bool = True) -> None:
