@@ -8,10 +8,14 @@ pattern of robomimic's ``SequenceDataset`` without in-memory caching, from an un
 a warm page cache (the files were just written); the figures are per batch, medians over ``--iters`` batches.
 
     python benchmarks/bench_sampling.py [--episodes 40] [--length 120] [--iters 30] [--no-gzip] [--dir /tmp/x]
+
+Fresh output tensors dominate the memmap side's cost (page faults on ~70 MB per batch): running with
+``THP_MEM_ALLOC_ENABLE=1`` (torch allocates CPU tensors on transparent huge pages) speeds it up about 2x here.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import statistics
 import tempfile
@@ -44,6 +48,11 @@ def smooth_frames(T: int, seed: int) -> torch.Tensor:
 
 
 def build(root: Path, episodes: int, length: int) -> DemoDataset:
+    if (root / "ds" / "metadata.json").is_file():  # --dir given and already built: reuse
+        ds = DemoDataset.open(root / "ds")
+        if ds.num_episodes == episodes and set(ds.episode_lengths) == {length}:
+            return ds
+        shutil.rmtree(root / "ds")
     with DemoWriter(root / "ds", metadata={"env": "bench"}) as w:
         for i in range(episodes):
             td = make_episode(length, image_keys=(), seed=i)
@@ -114,12 +123,15 @@ def main() -> None:
         ds = build(work, args.episodes, args.length)
         t_build = time.perf_counter() - t0
         t0 = time.perf_counter()
-        h5 = export_robomimic(ds, work / "demos.hdf5", image_keys=CAMS)
+        h5 = work / "demos.hdf5"
+        if not h5.exists():
+            export_robomimic(ds, h5, image_keys=CAMS)
         t_export = time.perf_counter() - t0
         files = {"hdf5 (uncompressed)": h5}
         if args.gzip:
             gz = work / "demos_gzip.hdf5"
-            gzip_copy(h5, gz)
+            if not gz.exists():
+                gzip_copy(h5, gz)
             files["hdf5 (gzip)"] = gz
         B, L = args.batch, args.slice_len
         sizes = ", ".join(f"{p.stat().st_size / 2**20:.0f} MiB {label}" for label, p in files.items())
@@ -127,7 +139,7 @@ def main() -> None:
               f"({sum(f.stat().st_size for f in (work / 'ds' / 'storage').rglob('*.memmap')) / 2**20:.0f} MiB memmap, "
               f"{sizes}; hdf5 also holds next_obs images); written in {t_build:.1f} s, exported in {t_export:.1f} s")
         print(f"batch: {B} windows x {L} steps; median over {args.iters} batches (warm page cache), "
-              f"torch threads={torch.get_num_threads()}")
+              f"torch threads={torch.get_num_threads()}, THP_MEM_ALLOC_ENABLE={os.environ.get('THP_MEM_ALLOC_ENABLE', '0')}")
         rb = ds.window_buffer(batch_size=B, slice_len=L, seed=0)
         sample = rb.sample()
         assert sample[keys.IMAGE].shape == (B, L, 3, 84, 84)
