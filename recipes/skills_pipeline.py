@@ -50,9 +50,9 @@ class CollectConfig:
     heldout_task: str = "Lift"
     """The unseen task to finetune and evaluate on."""
     demos_per_task: int = 10
-    """Successful demos per pretraining task."""
-    heldout_demos: int = 10
-    """Successful demos of the held-out task (the finetuning set)."""
+    """Successful expert demos collected per task (pretraining tasks and the held-out task)."""
+    heldout_demos: int = 0
+    """Finetune on the first N demos of the held-out task (0 = all of them)."""
     horizon: int = 300
     """Step limit of a collection episode (failed ones are dropped)."""
     cameras: list[str] = field(default_factory=list)
@@ -75,8 +75,12 @@ class CollectConfig:
             raise ValueError("collect.train_tasks is empty; give at least one pretraining task")
         if self.heldout_task in self.train_tasks:
             raise ValueError(f"collect.heldout_task {self.heldout_task!r} is also a pretraining task")
-        if min(self.demos_per_task, self.heldout_demos) < 1:
-            raise ValueError("collect.demos_per_task and collect.heldout_demos must be >= 1")
+        if self.demos_per_task < 1:
+            raise ValueError(f"collect.demos_per_task must be >= 1, got {self.demos_per_task}")
+        if not 0 <= self.heldout_demos <= self.demos_per_task:
+            raise ValueError(
+                f"collect.heldout_demos must be in [0, demos_per_task={self.demos_per_task}], got {self.heldout_demos}"
+            )
 
 
 @dataclass
@@ -85,6 +89,8 @@ class SkillsPipelineConfig:
 
     run_dir: str = "runs/skills-pipeline"
     """Everything goes under this directory (demos/, stage run dirs, results)."""
+    demos: str = ""
+    """Use this existing demo dataset instead of collecting one into <run_dir>/demos (task names = registry names)."""
     collect: CollectConfig = field(default_factory=CollectConfig)
     """Demo collection."""
     skill_model: object = field(default_factory=_model_config)
@@ -144,7 +150,7 @@ def smoke() -> SkillsPipelineConfig:
     )
     return SkillsPipelineConfig(
         run_dir="runs/smoke/skills-pipeline",
-        collect=CollectConfig(train_tasks=["Stack"], heldout_task="Lift", demos_per_task=1, heldout_demos=1, horizon=200),
+        collect=CollectConfig(train_tasks=["Stack"], heldout_task="Lift", demos_per_task=1, horizon=200),
         skill_model=skill, bc_model=BCModelConfig.like(skill),
         pretrain=OptimConfig(epochs=1, lr=1e-3, checkpoint_every=1), finetune=OptimConfig(epochs=1, lr=1e-3, checkpoint_every=1),
         pretrain_batch_size=2, finetune_batch_size=1, seeds=[95], pretrain_per_seed=False,
@@ -162,7 +168,7 @@ def cpu() -> SkillsPipelineConfig:
     skill, bc = _cpu_sizes(num_tasks=4, obj=23)
     return SkillsPipelineConfig(
         run_dir="runs/skills-pipeline",
-        collect=CollectConfig(demos_per_task=10, heldout_demos=10, horizon=300),
+        collect=CollectConfig(demos_per_task=12, horizon=300),
         skill_model=skill, bc_model=bc,
         pretrain=OptimConfig(epochs=30, lr=1e-3, checkpoint_every=10, grad_clip=1.0),
         finetune=OptimConfig(epochs=15, lr=1e-3, checkpoint_every=5, grad_clip=1.0),
@@ -175,7 +181,7 @@ def paper() -> SkillsPipelineConfig:
     """Paper A's sizes and protocol (GPU): two 128-px cameras, ResNet-18, 1024-wide nets, 50 demos per task,
     20 + 20 epochs, 3 seeds pretrained separately, 20 rollouts of <= 600 steps after every finetuning epoch."""
     return SkillsPipelineConfig(
-        collect=CollectConfig(demos_per_task=50, heldout_demos=50, horizon=600, cameras=["agentview", "robot0_eye_in_hand"],
+        collect=CollectConfig(demos_per_task=50, horizon=600, cameras=["agentview", "robot0_eye_in_hand"],
                               image_size=128, variation="diverse"),
         skill_model=_model_config(num_tasks=4), bc_model=BCModelConfig(num_tasks=4),
         pretrain=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
@@ -189,62 +195,30 @@ PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
 
 # ----------------------------------------------------------------------------- stage 1: demos
 def collect_demos(cfg: CollectConfig, root: Path) -> dict:
-    """Collect the demos into ``root`` (one dataset, task names = robosuite env names); skip if complete."""
-    from torchrl.envs import TransformedEnv
+    """Collect the demos of every task into ``root`` with :func:`torchrl_skills.envs.collect.collect_dataset`.
 
-    from torchrl_skills.data import DemoDataset, DemoWriter
-    from torchrl_skills.envs.experts import make_expert
-    from torchrl_skills.envs.registry import get_task, make_env
-    from torchrl_skills.utils.run import progress
+    One dataset (one task table, task names = registry names such as ``"robosuite/Lift"``), ``demos_per_task``
+    successful expert episodes of each pretraining task and of the held-out task. A finished collection with the
+    same settings is reused; an interrupted one is resumed.
+    """
+    from torchrl_skills.envs.collect import collect_dataset
 
-    wanted = {t: cfg.demos_per_task for t in cfg.train_tasks} | {cfg.heldout_task: cfg.heldout_demos}
-    if (root / "metadata.json").is_file():
-        try:
-            ds = DemoDataset.open(root)
-            have = {t["name"]: sum(1 for i in ds.episode_task_ids if i == t["task_id"]) for t in ds.metadata["tasks"]}
-            if all(have.get(t, 0) >= n for t, n in wanted.items()):
-                log.info("skills-pipeline: demos already at %s (%s)", root, have)
-                return {"root": str(root), "episodes": have, "collected": False}
-        except ValueError:
-            pass
-    resume = (root / "metadata.json").is_file()
-    stats: dict = {}
+    tasks = [_registry_name(t) for t in cfg.train_tasks + [cfg.heldout_task]]
     start = time.time()
-    meta = {"env": "robosuite", "cameras": cfg.cameras, "image_size": cfg.image_size,
-            "object_state_dim": cfg.object_state_dim, "variation": cfg.variation, "noise": cfg.noise}
-    with DemoWriter(root, metadata=meta, resume=resume) as writer:
-        done = {}
-        for t in writer.metadata["tasks"]:
-            done[t["name"]] = sum(1 for e in writer.metadata["episodes"] if e.get("task_id") == t["task_id"])
-        for ti, (task, n) in enumerate(wanted.items()):
-            spec = get_task(task)
-            need = n - done.get(task, 0)
-            if need <= 0:
-                continue
-            env = make_env(spec.name, cameras=tuple(cfg.cameras), image_size=cfg.image_size, horizon=cfg.horizon,
-                           terminate_on_success=True, seed=cfg.seed + 1000 * ti)
-            env = TransformedEnv(env, PadObservation(keys.OBJECT_STATE, cfg.object_state_dim))
-            expert = make_expert(env, variation=None if cfg.variation == "default" else cfg.variation,
-                                 seed=cfg.seed + ti, noise=cfg.noise)
-            ok = tries = steps = 0
-            bar = progress(total=need, desc=f"collect {task}")
-            while ok < need and tries < 3 * need:
-                tries += 1
-                with torch.no_grad():
-                    td = env.rollout(cfg.horizon, expert, break_when_any_done=True)
-                if not bool(td["next", keys.SUCCESS].any()):
-                    continue
-                writer.add_episode(td, task=spec.env_name, language=spec.language_instruction)
-                ok += 1
-                steps += td.shape[0]
-                bar.update(1)
-            bar.close()
-            env.close()
-            if ok < need:
-                raise RuntimeError(f"collect {task}: only {ok} of {need} expert episodes succeeded in {tries} tries")
-            stats[task] = {"demos": ok, "tries": tries, "mean_length": steps / max(ok, 1)}
-    log.info("skills-pipeline: collected %s in %.0fs", stats, time.time() - start)
-    return {"root": str(root), "episodes": stats, "collected": True, "wall_time_s": round(time.time() - start, 1)}
+    out = collect_dataset(
+        root, tasks, cfg.demos_per_task, cameras=tuple(cfg.cameras), image_size=cfg.image_size, noise=cfg.noise,
+        variation=None if cfg.variation == "default" else cfg.variation, seed=cfg.seed, horizon=cfg.horizon,
+        object_state_dim=cfg.object_state_dim, resume=True,
+    )
+    out = dict(out) if isinstance(out, dict) else {"result": out}
+    out["wall_time_s"] = round(time.time() - start, 1)
+    return out
+
+
+def _registry_name(task: str) -> str:
+    from torchrl_skills.envs.registry import get_task
+
+    return get_task(task).name
 
 
 # ----------------------------------------------------------------------------- stages 2-4
@@ -253,7 +227,7 @@ def _eval_cfg(cfg: SkillsPipelineConfig) -> EvalConfig:
 
     ev = copy.deepcopy(cfg.eval)
     ev.task = get_task(cfg.collect.heldout_task).name
-    ev.dataset_task = cfg.collect.heldout_task
+    ev.dataset_task = ev.task
     ev.cameras = list(cfg.collect.cameras)
     ev.image_size = cfg.collect.image_size
     ev.object_state_dim = cfg.collect.object_state_dim
@@ -275,12 +249,18 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     run = Path(cfg.run_dir)
     save_config(cfg, run / "config.json")
     timings: dict = {}
-    demos = run / "demos"
     t0 = time.time()
-    collected = collect_demos(cfg.collect, demos)
+    if cfg.demos:
+        demos = Path(cfg.demos)
+        collected = {"root": str(demos), "collected": False}
+    else:
+        demos = run / "demos"
+        collected = collect_demos(cfg.collect, demos)
+        collected["collected"] = True
     timings["collect_s"] = round(time.time() - t0, 1)
-    data = lambda tasks, bs: DataConfig(root=str(demos), tasks=list(tasks), batch_size=bs)  # noqa: E731
-    held = cfg.collect.heldout_task
+    data = lambda tasks, bs, n=0: DataConfig(  # noqa: E731
+        root=str(demos), tasks=[_registry_name(t) for t in tasks], batch_size=bs, num_demos=n)
+    held = _registry_name(cfg.collect.heldout_task)
     ev = _eval_cfg(cfg)
     pre_seeds = cfg.seeds if cfg.pretrain_per_seed else cfg.seeds[:1]
 
@@ -313,7 +293,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
         pseed = seed if cfg.pretrain_per_seed else pre_seeds[0]
         if "skills" in cfg.methods:
             fc = finetune_skills.FinetuneSkillsConfig(
-                pretrained=str(run / "pretrain-skills" / f"seed{pseed}"), data=data([held], cfg.finetune_batch_size),
+                pretrained=str(run / "pretrain-skills" / f"seed{pseed}"), data=data([held], cfg.finetune_batch_size, cfg.collect.heldout_demos),
                 loss=copy.deepcopy(cfg.finetune_loss), optim=_optim(cfg.finetune, seed), eval=copy.deepcopy(ev),
                 log=LogConfig(run_dir=str(run / "finetune" / "skills" / f"seed{seed}"), backend=cfg.log_backend),
             )
@@ -323,7 +303,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
                 continue
             tc = train_bc.TrainBCConfig(
                 stage="finetune", init_from=str(run / "pretrain-bc" / f"seed{pseed}") if method == "bc" else "",
-                data=data([held], cfg.finetune_batch_size), model=copy.deepcopy(cfg.bc_model),
+                data=data([held], cfg.finetune_batch_size, cfg.collect.heldout_demos), model=copy.deepcopy(cfg.bc_model),
                 optim=_optim(cfg.finetune, seed), eval=copy.deepcopy(ev), method=method,
                 log=LogConfig(run_dir=str(run / "finetune" / method / f"seed{seed}"), backend=cfg.log_backend),
             )

@@ -22,12 +22,13 @@ def _check_outputs(out, run, methods, seeds):
 
 
 def test_pipeline_on_existing_demos(tmp_path):
-    """Collection is skipped when the dataset already holds enough demos; everything else runs for real."""
+    """An existing dataset (demos=...) replaces the collection; everything else runs for real."""
     cfg = S.smoke()
     cfg.run_dir = str(tmp_path / "pipe")
+    cfg.demos = str(tmp_path / "demos")
     cfg.seeds = [95, 96]
     cfg.methods = ["skills"]
-    write_demos(tmp_path / "pipe" / "demos", per_task=1, tasks=("Stack", "Lift"))
+    write_demos(tmp_path / "demos", per_task=1, tasks=("robosuite/Stack", "robosuite/Lift"))
     out = S.main(cfg)
     assert out["demos"]["collected"] is False
     _check_outputs(out, tmp_path / "pipe", ["skills"], [95, 96])
@@ -53,5 +54,9 @@ def test_pipeline_smoke_collects_real_demos(tmp_path):
     cfg.run_dir = str(tmp_path / "pipe")
     out = S.main(cfg)
     assert out["demos"]["collected"] is True
-    assert out["demos"]["episodes"]["Stack"]["demos"] == 1 and out["demos"]["episodes"]["Lift"]["demos"] == 1
+    from torchrl_skills.data import DemoDataset
+
+    ds = DemoDataset.open(tmp_path / "pipe" / "demos")
+    assert sorted(t["name"] for t in ds.metadata["tasks"]) == ["robosuite/Lift", "robosuite/Stack"]
+    assert ds.num_episodes == 2
     _check_outputs(out, tmp_path / "pipe", ["skills", "bc", "bc_untrained"], [95])
