@@ -41,3 +41,17 @@ def test_errors():
         freeze("encoder")
     with pytest.raises(TypeError, match="nn.Module"):
         unfreeze(3)
+
+
+def test_frozen_module_pickles_and_deep_copies():
+    import copy
+    import pickle
+
+    enc = nn.Sequential(nn.Linear(3, 3), nn.BatchNorm1d(3))
+    freeze(enc)
+    for clone in (copy.deepcopy(enc), pickle.loads(pickle.dumps(enc))):
+        nn.Sequential(clone).train()
+        assert not clone.training and not clone[1].training and is_frozen(clone)
+        # the clone's pinned train() acts on the clone, not on the original
+        unfreeze(clone)
+        assert clone.training and is_frozen(enc)

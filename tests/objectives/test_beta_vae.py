@@ -11,6 +11,15 @@ from torchrl_skills.objectives.beta_vae import gaussian_kl_standard_normal
 P = FITVID_PRESETS["smoke"]
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _nets(seed=0):
     torch.manual_seed(seed)
     return FitVidEncoder(**P, variational=True), FitVidDecoder(**P)
@@ -59,8 +68,8 @@ def test_gradients_reach_encoder_and_decoder_and_set_keys():
 
 def test_training_reduces_reconstruction_error():
     torch.manual_seed(0)
-    enc, dec = FitVidEncoder(**P, image_size=32, variational=True), FitVidDecoder(**P, image_size=32)
-    colours = torch.rand(8, 3, 1, 1).expand(8, 3, 32, 32)
+    enc, dec = FitVidEncoder(**P, image_size=16, variational=True), FitVidDecoder(**P, image_size=16)
+    colours = torch.rand(8, 3, 1, 1).expand(8, 3, 16, 16)
     td = TensorDict({keys.IMAGE: colours.contiguous()}, [8])
     loss = BetaVAELoss(enc, dec)
     opt = torch.optim.Adam(loss.parameters(), lr=3e-3)

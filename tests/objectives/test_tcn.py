@@ -9,6 +9,15 @@ from torchrl_skills.modules import FITVID_PRESETS, FitVidEncoder
 from torchrl_skills.objectives import TCNLoss, sample_tcn_triplets
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_sampler_respects_order_masks_and_other_video():
     mask = torch.zeros(4, 12, dtype=torch.bool)
     mask[0, :12] = True
@@ -80,10 +89,10 @@ def test_gradients_metrics_and_set_keys():
 
 def test_training_separates_positive_from_negatives():
     torch.manual_seed(0)
-    enc = FitVidEncoder(**FITVID_PRESETS["smoke"])
+    enc = FitVidEncoder(**FITVID_PRESETS["smoke"], image_size=16)
     # two videos whose brightness ramps over time: nearer frames look more alike
     ramp = torch.linspace(0, 1, 8).view(1, 8, 1, 1, 1)
-    base = torch.rand(2, 1, 3, 64, 64) * 0.3
+    base = torch.rand(2, 1, 3, 16, 16) * 0.3
     images = (base + 0.7 * ramp).clamp(0, 1)
     td = TensorDict({keys.IMAGE: images}, [2, 8])
     loss = TCNLoss(enc, num_per_video=8, generator=torch.Generator().manual_seed(0))

@@ -12,8 +12,6 @@ Reference:
 """
 from __future__ import annotations
 
-import types
-
 from torch import nn
 
 __all__ = ["freeze", "is_frozen", "unfreeze"]
@@ -21,8 +19,17 @@ __all__ = ["freeze", "is_frozen", "unfreeze"]
 _FLAG = "_torchrl_skills_frozen"
 
 
-def _pinned_eval_train(self: nn.Module, mode: bool = True) -> nn.Module:
-    return nn.Module.train(self, False)
+class _PinnedEval:
+    """Replaces a frozen module's ``train`` method: any ``train(mode)`` keeps it in eval mode.
+
+    A small class (not a bound function) so that frozen modules still pickle and deep-copy.
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        self.module = module
+
+    def __call__(self, mode: bool = True) -> nn.Module:
+        return nn.Module.train(self.module, False)
 
 
 def freeze(module: nn.Module) -> nn.Module:
@@ -45,7 +52,7 @@ def freeze(module: nn.Module) -> nn.Module:
     for p in module.parameters():
         p.requires_grad_(False)
     for m in module.modules():
-        m.train = types.MethodType(_pinned_eval_train, m)
+        m.train = _PinnedEval(m)
         setattr(m, _FLAG, True)
     nn.Module.train(module, False)
     return module

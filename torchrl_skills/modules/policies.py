@@ -16,7 +16,9 @@ Distribution: ``"normal"`` (default; torchrl ``IndependentNormal``, the paper's 
 squashing, so expert actions at exactly +-1 such as robosuite's gripper keep a finite likelihood)
 or ``"tanh_normal"`` (torchrl ``TanhNormal`` bounded to ``[low, high]``). The deterministic action
 (``InteractionType.DETERMINISTIC``, used for evaluation rollouts and for the held-out action MSE)
-is the Gaussian mean (the tanh of the mean for ``tanh_normal``).
+is the Gaussian mean (the tanh of the mean for ``tanh_normal``). Outside a
+``set_interaction_type(InteractionType.RANDOM)`` context (which torchrl collectors set) the actor
+returns this deterministic action; inside it, a sample.
 
 Reference:
     Paper B, §3 (policy input) and Appendix A.1 (MLP 4 x 2048, Gaussian head).
