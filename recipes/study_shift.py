@@ -1,0 +1,374 @@
+"""Paper B's distribution-shift study for one shift: pretrain per magnitude, adapt by BC, evaluate, plot.
+
+``torchrl-skills study-shift --preset cpu shift=camera`` sweeps one shift (``task``, ``camera``, ``color``,
+``noise``, ``morphology``) over its magnitudes. Per (magnitude, objective) it pretrains a FitVid encoder on that
+magnitude's videos; per (adaptation mode, number of demos) it trains ``num_seeds`` BC policies on the target's
+demos, keeps the ``keep_seeds`` with the lowest held-out action MSE and evaluates them in the target env. The
+oracle-state and random-CNN references are run once per demo count. Results go to
+``<run_dir>/<shift>/``: ``cells/*.json`` (one per finished cell, written atomically: a rerun skips them),
+``results.csv`` (one row per cell), ``summary.csv`` (pooled over demo counts, Figure 4's aggregation) and
+``figure.png`` (success vs magnitude, frozen vs LP-FT, reference lines). See ``docs/study-shift.md``.
+
+Reference:
+    Zhao, Karamcheti, Kollar, Finn, Liang, "What Makes Representation Learning from Videos Hard for
+    Control?", §3-§4, Figure 4 and Appendix A.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+from torchrl_skills import keys
+from torchrl_skills.utils.config import config_to_dict, save_config
+from torchrl_skills.utils.run import make_logger, seed_everything
+
+__all__ = ["StudyShiftConfig", "DataConfig", "PretrainConfig", "BCConfig", "EvalConfig", "PRESETS", "main"]
+
+log = logging.getLogger(__name__)
+
+_SHIFTS = ("task", "camera", "color", "noise", "morphology")
+_OBJECTIVES = ("vae", "fp", "fp_action", "tcn")
+_MODES = ("frozen", "lpft", "finetune")
+_REFERENCES = ("state", "random_cnn")
+_MODELS = ("smoke", "cpu", "paper")
+
+
+@dataclass
+class DataConfig:
+    """Shift datasets (cached under ``root``; see ``torchrl_skills.envs.shift_datasets``)."""
+
+    #: where datasets are cached (shared by studies; a complete dataset is reused)
+    root: str = "runs/data/shift"
+    #: pretraining videos per magnitude (Paper B: 200)
+    num_videos: int = 200
+    #: held-out validation demos for the offline seed selection
+    val_demos: int = 10
+    #: image size (None: 64 for MetaWorld shifts, 84 for robosuite shifts, as Paper B)
+    image_size: Optional[int] = None
+    #: episode step limit (None: 100 for MetaWorld, 80 for robosuite Lift)
+    horizon: Optional[int] = None
+    #: target task (None: drawer-open-v3 for MetaWorld shifts, Lift for robosuite shifts)
+    task: Optional[str] = None
+    #: action-noise std of the expert in the target / in-distribution data (Paper B §4.4: 0.05)
+    expert_noise: float = 0.05
+    #: keep only successful downstream demos
+    success_only_demos: bool = True
+
+    def __post_init__(self):
+        if self.num_videos < 1 or self.val_demos < 1:
+            raise ValueError(f"data.num_videos and data.val_demos must be >= 1, got {self.num_videos}, {self.val_demos}")
+        if self.expert_noise < 0:
+            raise ValueError(f"data.expert_noise must be >= 0, got {self.expert_noise}")
+
+
+@dataclass
+class PretrainConfig:
+    """Encoder pretraining (one encoder per magnitude and objective)."""
+
+    #: objectives: vae (β-VAE reconstruction), fp (forward prediction, n=5), fp_action (action-conditioned), tcn
+    objectives: list = field(default_factory=lambda: list(_OBJECTIVES))
+    #: FitVid size preset (torchrl_skills.modules.FITVID_PRESETS: smoke, cpu, paper)
+    model: str = "paper"
+    #: gradient steps
+    steps: int = 20000
+    #: frames encoded per step (Paper B: twice the episode length, about 200)
+    batch_frames: int = 200
+    #: Adam learning rate (Paper B A.1)
+    lr: float = 1e-3
+    #: forward-prediction offset n (Paper B §3)
+    horizon: int = 5
+    #: β-VAE KL weight (Paper B gives none)
+    beta: float = 1e-4
+
+    def __post_init__(self):
+        bad = [o for o in self.objectives if o not in _OBJECTIVES]
+        if bad or not self.objectives:
+            raise ValueError(f"pretrain.objectives {self.objectives!r}: expected a non-empty subset of {list(_OBJECTIVES)}")
+        if self.model not in _MODELS:
+            raise ValueError(f"pretrain.model must be one of {_MODELS}, got {self.model!r}")
+        if self.steps < 1 or self.batch_frames < 2 or self.lr <= 0:
+            raise ValueError(f"pretrain: need steps >= 1, batch_frames >= 2, lr > 0; got {self.steps}, {self.batch_frames}, {self.lr}")
+
+
+@dataclass
+class BCConfig:
+    """Downstream behaviour cloning and offline selection."""
+
+    #: adaptation modes of pretrained encoders: frozen, lpft, finetune
+    modes: list = field(default_factory=lambda: ["frozen", "lpft"])
+    #: reference policies: state (BC on ground-truth state), random_cnn (BC through a random CNN)
+    references: list = field(default_factory=lambda: list(_REFERENCES))
+    #: downstream demo counts (Paper B: 5, 10, 25, 50, 100)
+    demo_counts: list = field(default_factory=lambda: [5, 10, 25, 50, 100])
+    #: policy MLP hidden sizes (Paper B: 4 x 2048)
+    hidden: list = field(default_factory=lambda: [2048] * 4)
+    #: gradient steps per policy
+    steps: int = 5000
+    #: steps per batch when only the head trains (Paper B: 8 x the episode length)
+    batch_size: int = 800
+    #: steps per batch when the encoder trains too (images through the encoder)
+    finetune_batch_size: int = 256
+    #: LP-FT: share of the steps spent linear probing
+    lp_fraction: float = 0.5
+    #: Adam rate for head-only training (frozen, state, LP phase; Paper B: 1e-3)
+    lr_probe: float = 1e-3
+    #: Adam rate when the encoder trains (finetune, random CNN, FT phase; Paper B: 1e-4)
+    lr_finetune: float = 1e-4
+    #: checkpoints per policy compared by held-out MSE
+    num_checkpoints: int = 5
+    #: BC seeds per setting (Paper B: 5)
+    num_seeds: int = 5
+    #: seeds kept by lowest held-out MSE (Paper B: 3)
+    keep_seeds: int = 3
+
+    def __post_init__(self):
+        if any(m not in _MODES for m in self.modes):
+            raise ValueError(f"bc.modes {self.modes!r}: expected a subset of {list(_MODES)}")
+        if any(r not in _REFERENCES for r in self.references):
+            raise ValueError(f"bc.references {self.references!r}: expected a subset of {list(_REFERENCES)}")
+        if not self.demo_counts or any(int(n) < 1 for n in self.demo_counts):
+            raise ValueError(f"bc.demo_counts must be positive ints, got {self.demo_counts!r}")
+        if not 1 <= self.keep_seeds <= self.num_seeds:
+            raise ValueError(f"bc.keep_seeds must be in [1, num_seeds={self.num_seeds}], got {self.keep_seeds}")
+        if not 0 < self.lp_fraction < 1:
+            raise ValueError(f"bc.lp_fraction must be in (0, 1), got {self.lp_fraction}")
+        if self.steps < 1 or self.num_checkpoints < 1:
+            raise ValueError(f"bc.steps and bc.num_checkpoints must be >= 1, got {self.steps}, {self.num_checkpoints}")
+
+
+@dataclass
+class EvalConfig:
+    """Closed-loop evaluation in the target env."""
+
+    #: rollouts per kept seed (Paper B: 50)
+    episodes: int = 50
+    #: step limit per rollout (None: the target's horizon)
+    max_steps: Optional[int] = None
+    #: env seed of the rollouts (every policy sees the same episodes)
+    seed: int = 12345
+
+    def __post_init__(self):
+        if self.episodes < 1:
+            raise ValueError(f"eval.episodes must be >= 1, got {self.episodes}")
+
+
+@dataclass
+class StudyShiftConfig:
+    """The study of one shift."""
+
+    #: the shift: task, camera, color, noise, morphology
+    shift: str = "camera"
+    #: magnitudes to run (None: all of the shift's, in order)
+    magnitudes: Optional[list] = None
+    #: run directory; results go to <run_dir>/<shift>
+    run_dir: str = "runs/study-shift"
+    #: datasets
+    data: DataConfig = field(default_factory=DataConfig)
+    #: encoder pretraining
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    #: behaviour cloning and selection
+    bc: BCConfig = field(default_factory=BCConfig)
+    #: evaluation
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    #: logger backend: wandb (offline by default), csv, none
+    logger: str = "wandb"
+    #: base seed (datasets, pretraining, BC seeds)
+    seed: int = 0
+    #: torch CPU threads (1 is far faster for these small nets on a loaded 2-core machine; restored on return)
+    threads: int = 1
+
+    def __post_init__(self):
+        if self.shift not in _SHIFTS:
+            raise ValueError(f"shift must be one of {list(_SHIFTS)}, got {self.shift!r}")
+        if self.logger not in ("wandb", "csv", "none"):
+            raise ValueError(f"logger must be wandb, csv or none, got {self.logger!r}")
+        if self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+
+
+def smoke() -> StudyShiftConfig:
+    """Seconds: 2 magnitudes, 2 tiny videos, 32² images, a few steps (used by the tests)."""
+    return StudyShiftConfig(
+        shift="camera", magnitudes=["in-dist", "shift-1"], run_dir="runs/study-shift-smoke", logger="none",
+        data=DataConfig(root="runs/data/shift-smoke", num_videos=2, val_demos=1, image_size=32, horizon=12,
+                        success_only_demos=False),
+        pretrain=PretrainConfig(objectives=["vae"], model="smoke", steps=2, batch_frames=8),
+        bc=BCConfig(demo_counts=[2], hidden=[32, 32], steps=4, batch_size=16, finetune_batch_size=8,
+                    num_checkpoints=2, num_seeds=2, keep_seeds=1),
+        eval=EvalConfig(episodes=1, max_steps=12),
+    )
+
+
+def cpu() -> StudyShiftConfig:
+    """A real but small study on a 2-core CPU: 20 videos, 25 demos, β-VAE only, 3 seeds (keep 2), 10 rollouts."""
+    return StudyShiftConfig(
+        shift="camera", logger="csv", run_dir="runs/study-shift-cpu",
+        data=DataConfig(root="runs/data/shift-cpu", num_videos=20, val_demos=5, image_size=64),
+        pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=400, batch_frames=32),
+        bc=BCConfig(demo_counts=[25], hidden=[256] * 4, steps=600, batch_size=256, finetune_batch_size=32,
+                    num_checkpoints=3, num_seeds=3, keep_seeds=2),
+        eval=EvalConfig(episodes=10),
+    )
+
+
+def paper() -> StudyShiftConfig:
+    """Paper B's sizes (GPU): 200 videos, 4 objectives, demos {5,...,100}, 5 seeds (keep 3), 50 rollouts."""
+    return StudyShiftConfig(shift="camera", logger="wandb", run_dir="runs/study-shift")
+
+
+PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
+
+
+def _fingerprint(cfg: StudyShiftConfig) -> str:
+    """What a finished cell depends on: everything but the run directory and the logger."""
+    d = config_to_dict(cfg)
+    for k in ("run_dir", "logger", "magnitudes", "threads"):
+        d.pop(k, None)
+    d["bc"].pop("modes", None)
+    d["bc"].pop("references", None)
+    d["bc"].pop("demo_counts", None)
+    d["pretrain"].pop("objectives", None)
+    return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def main(cfg: StudyShiftConfig) -> dict:
+    """Run (or resume) the study of ``cfg.shift``; returns the summary table, file paths and timings."""
+    import torch
+
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        return _run(cfg)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _run(cfg: StudyShiftConfig) -> dict:
+    import torch
+
+    from torchrl_skills.envs.shift_datasets import make_collection_env, make_shift_dataset, make_shift_spec, make_target_demos
+    from torchrl_skills.modules import FITVID_PRESETS, FitVidEncoder
+    from torchrl_skills.utils import study
+
+    t_start = time.perf_counter()
+    seed_everything(cfg.seed)
+    suite_default = 84 if cfg.shift in ("noise", "morphology") else 64
+    spec = make_shift_spec(cfg.shift, task=cfg.data.task, image_size=cfg.data.image_size or suite_default,
+                           horizon=cfg.data.horizon, expert_noise=cfg.data.expert_noise)
+    magnitudes = list(cfg.magnitudes) if cfg.magnitudes else list(spec.magnitudes)
+    for m in magnitudes:
+        spec.source(m)  # validates the label
+    run_dir = Path(cfg.run_dir) / cfg.shift
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fp = _fingerprint(cfg)
+    fp_file = run_dir / "fingerprint.txt"
+    if fp_file.is_file() and fp_file.read_text().strip() != fp:
+        raise ValueError(
+            f"{run_dir}: holds results of a different configuration (fingerprint {fp_file.read_text().strip()}, "
+            f"this config {fp}); pass another run_dir=... or delete {run_dir}"
+        )
+    fp_file.write_text(fp)
+    save_config(cfg, run_dir / "config.json")
+    logger = make_logger(cfg.logger, run_dir, exp_name=f"study-{cfg.shift}", config=config_to_dict(cfg))
+    image_key, state_key, object_key, action_key = keys.IMAGE, keys.STATE, keys.OBJECT_STATE, keys.ACTION
+    entries = [image_key, state_key, object_key, action_key]
+    timings = {}
+
+    # ---- data: downstream demos + validation demos in the target, videos per magnitude
+    t0 = time.perf_counter()
+    success_only = cfg.data.success_only_demos
+    demos = make_target_demos(spec, cfg.data.root, max(cfg.bc.demo_counts), seed=cfg.seed + 1, role="demos",
+                              success_only=success_only)
+    val_ds = make_target_demos(spec, cfg.data.root, cfg.data.val_demos, seed=cfg.seed + 2, role="validation",
+                               success_only=success_only)
+    val = study.load_steps(val_ds, entries)
+    demo_cache: dict = {}
+
+    def demo_steps(n: int):
+        if n not in demo_cache:
+            demo_cache[n] = study.load_steps(demos.first_n(int(n)), entries)
+        return demo_cache[n]
+
+    videos = {m: make_shift_dataset(spec, m, cfg.data.root, cfg.data.num_videos, seed=cfg.seed) for m in magnitudes}
+    timings["data_s"] = time.perf_counter() - t0
+
+    # ---- pretraining, one encoder per (magnitude, objective)
+    t0 = time.perf_counter()
+    model = dict(FITVID_PRESETS[cfg.pretrain.model])
+    size = spec.target.image_size
+    encoders, pretrain_info = {}, {}
+    for m in magnitudes:
+        for obj in cfg.pretrain.objectives:
+            enc, info = study.pretrain_encoder(
+                obj, videos[m], run_dir / "encoders" / f"{m}__{obj}.pt".replace("/", "_"), image_size=size,
+                widths=model["widths"], blocks_per_stage=model["blocks_per_stage"], latent_dim=model["latent_dim"],
+                steps=cfg.pretrain.steps, batch_frames=cfg.pretrain.batch_frames, lr=cfg.pretrain.lr,
+                horizon=cfg.pretrain.horizon, beta=cfg.pretrain.beta, seed=cfg.seed, desc=f"pretrain {obj} {m}")
+            encoders[(m, obj)] = enc
+            pretrain_info[f"{m}/{obj}"] = info
+            logger.log_scalar(f"pretrain/{m}/{obj}/final_loss", float(info["final_loss"] or 0.0))
+    timings["pretrain_s"] = time.perf_counter() - t0
+
+    def random_encoder(seed: int):
+        torch.manual_seed(seed)
+        return FitVidEncoder(image_size=size, widths=model["widths"], blocks_per_stage=model["blocks_per_stage"],
+                             latent_dim=model["latent_dim"])
+
+    # ---- cells
+    cells = [study.Cell(study.REFERENCE_MAGNITUDE, ref, "scratch", int(n)) for ref in cfg.bc.references for n in cfg.bc.demo_counts]
+    cells += [study.Cell(m, obj, mode, int(n)) for m in magnitudes for obj in cfg.pretrain.objectives
+              for mode in cfg.bc.modes for n in cfg.bc.demo_counts]
+    max_steps = cfg.eval.max_steps or spec.target.horizon
+    eval_env = make_collection_env(spec.target, seed=cfg.eval.seed)
+    bc = study.BCSettings(hidden=tuple(cfg.bc.hidden), steps=cfg.bc.steps, batch_size=cfg.bc.batch_size,
+                          finetune_batch_size=cfg.bc.finetune_batch_size, lp_fraction=cfg.bc.lp_fraction,
+                          lr_probe=cfg.bc.lr_probe, lr_finetune=cfg.bc.lr_finetune, num_checkpoints=cfg.bc.num_checkpoints)
+    ctx = study.StudyContext(demos=demo_steps, val=val, encoders=encoders, make_random_encoder=random_encoder,
+                             eval_env=eval_env, bc=bc, num_seeds=cfg.bc.num_seeds, keep_seeds=cfg.bc.keep_seeds,
+                             eval_episodes=cfg.eval.episodes, max_steps=max_steps, seed=cfg.seed, eval_seed=cfg.eval.seed)
+    store = study.CellStore(run_dir)
+
+    def on_done(cell, record):
+        logger.log_scalar(f"success/{cell.cell_id}", float(record["success_mean"]))
+
+    t0 = time.perf_counter()
+    try:
+        records, stats = study.run_cells(cells, lambda c: study.run_study_cell(c, ctx), store,
+                                         desc=f"study {cfg.shift}", on_done=on_done)
+    finally:
+        eval_env.close()
+    timings["cells_s"] = time.perf_counter() - t0
+
+    # ---- tables and figure
+    for rec in records:
+        rec["shift"] = cfg.shift
+    columns = ["shift", "magnitude", "objective", "mode", "num_demos", "success_mean", "success_se", "kept_successes",
+               "kept_seeds", "kept_val_mse", "val_mse", "best_steps", "num_train_steps", "train_s", "eval_s", "wall_s"]
+    results_csv = study.write_csv(records, run_dir / "results.csv", columns)
+    summary = study.aggregate_results(records)
+    order = {m: i for i, m in enumerate([study.REFERENCE_MAGNITUDE] + magnitudes)}
+    summary.sort(key=lambda r: (order.get(r["magnitude"], 99), r["objective"], r["mode"]))
+    summary_csv = study.write_csv(summary, run_dir / "summary.csv")
+    figure = study.plot_shift_results(summary, run_dir / "figure.png", magnitudes=magnitudes,
+                                      title=f"{cfg.shift} shift ({spec.target.suite}: {', '.join(spec.target.tasks)})",
+                                      xlabel=f"{cfg.shift} shift magnitude")
+    timings["total_s"] = time.perf_counter() - t_start
+    cell_walls = [r["wall_s"] for r in records if "wall_s" in r]
+    return {
+        "shift": cfg.shift,
+        "magnitudes": magnitudes,
+        "cells_run": stats["run"],
+        "cells_skipped": stats["skipped"],
+        "summary": summary,
+        "results_csv": str(results_csv),
+        "summary_csv": str(summary_csv),
+        "figure": str(figure),
+        "timings": timings,
+        "mean_cell_wall_s": sum(cell_walls) / len(cell_walls) if cell_walls else 0.0,
+        "pretrain": pretrain_info,
+    }

@@ -1,0 +1,91 @@
+"""study-shift: the smoke preset runs in-process, writes its tables and figure, and a killed sweep resumes."""
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from torchrl_skills.recipes import study_shift
+from torchrl_skills.recipes.cli import main as cli_main
+from torchrl_skills.utils import study
+
+
+def _smoke(tmp_path):
+    cfg = study_shift.smoke()
+    cfg.run_dir = str(tmp_path / "runs")
+    cfg.data.root = str(tmp_path / "data")
+    return cfg
+
+
+def test_smoke_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
+    cfg = _smoke(tmp_path)
+    expected = 2 + 2 * 2  # (state, random_cnn) + 2 magnitudes x (frozen, lpft), one demo count
+    real = study.run_study_cell
+    calls = []
+
+    def killed_at_third(cell, ctx):
+        calls.append(cell.cell_id)
+        if len(calls) == 3:
+            raise RuntimeError("killed")
+        return real(cell, ctx)
+
+    monkeypatch.setattr(study, "run_study_cell", killed_at_third)
+    with pytest.raises(RuntimeError, match="killed"):
+        study_shift.main(cfg)
+    cells_dir = tmp_path / "runs" / "camera" / "cells"
+    assert len(list(cells_dir.glob("*.json"))) == 2
+    assert not list(cells_dir.glob(".*tmp"))  # nothing half-written
+
+    monkeypatch.setattr(study, "run_study_cell", real)
+    out = study_shift.main(cfg)
+    assert out["cells_skipped"] == 2 and out["cells_run"] == expected - 2
+
+    with open(out["results_csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == expected
+    assert {r["objective"] for r in rows} == {"state", "random_cnn", "vae"}
+    assert {(r["magnitude"], r["mode"]) for r in rows if r["objective"] == "vae"} == {
+        ("in-dist", "frozen"), ("in-dist", "lpft"), ("shift-1", "frozen"), ("shift-1", "lpft")}
+    for r in rows:
+        assert 0.0 <= float(r["success_mean"]) <= 1.0
+        assert len(r["kept_seeds"].split(";")) == cfg.bc.keep_seeds
+        assert len(r["val_mse"].split(";")) == cfg.bc.num_seeds
+    assert (tmp_path / "runs" / "camera" / "figure.png").stat().st_size > 1000
+    assert {r["mode"] for r in out["summary"]} == {"scratch", "frozen", "lpft"}
+    # the kept seeds are the lowest held-out MSEs
+    rec = json.loads(next(cells_dir.glob("in-dist__vae__lpft__n2.json")).read_text())
+    assert rec["kept_val_mse"] == sorted(rec["val_mse"])[: cfg.bc.keep_seeds]
+
+    # a finished sweep does nothing again; encoders and datasets are reused
+    out = study_shift.main(cfg)
+    assert out["cells_run"] == 0 and out["cells_skipped"] == expected
+    assert all(info["loaded"] for info in out["pretrain"].values())
+
+
+def test_changed_config_refuses_the_old_run_dir(tmp_path):
+    cfg = _smoke(tmp_path)
+    run = tmp_path / "runs" / "camera"
+    run.mkdir(parents=True)
+    (run / "fingerprint.txt").write_text("0123456789ab")
+    with pytest.raises(ValueError, match="different configuration"):
+        study_shift.main(cfg)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="shift must be one of"):
+        study_shift.StudyShiftConfig(shift="lighting")
+    with pytest.raises(ValueError, match="keep_seeds"):
+        study_shift.BCConfig(num_seeds=2, keep_seeds=3)
+    with pytest.raises(ValueError, match="objectives"):
+        study_shift.PretrainConfig(objectives=["simclr"])
+    with pytest.raises(ValueError, match="modes"):
+        study_shift.BCConfig(modes=["adapter"])
+    for name, preset in study_shift.PRESETS.items():
+        assert isinstance(preset(), study_shift.StudyShiftConfig), name
+
+
+def test_cli_show(capsys):
+    assert cli_main(["study-shift", "shift=noise", "--preset", "smoke", "--show"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["shift"] == "noise" and shown["bc"]["keep_seeds"] == 1
