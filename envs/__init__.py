@@ -12,7 +12,13 @@ from torchrl_skills.envs.registry import TASKS, TaskSpec, get_task, list_tasks, 
 from torchrl_skills.envs.robosuite import RobosuiteEnv, RobosuiteWrapper, camera_keys  # noqa: E402
 from torchrl_skills.envs.shifts import ActionNoise, CameraOrbit, ColorRandomizer, NoisyPolicy, orbit_camera  # noqa: E402
 from torchrl_skills.envs.transforms import make_transforms  # noqa: E402
-from torchrl_skills.envs.metaworld import MetaWorldEnv, MetaWorldWrapper, metaworld_env_names, metaworld_task_specs  # noqa: E402
+from torchrl_skills.envs.metaworld import (  # noqa: E402
+    MetaWorldEnv,
+    MetaWorldWrapper,
+    metaworld_camera_keys,
+    metaworld_env_names,
+    metaworld_task_specs,
+)
 
 __all__ = [
     "RobosuiteEnv",
@@ -34,6 +40,7 @@ __all__ = [
     # other helpers add their exports below this line
     "MetaWorldEnv",
     "MetaWorldWrapper",
+    "metaworld_camera_keys",
     "metaworld_env_names",
     "metaworld_task_specs",
 ]

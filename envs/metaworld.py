@@ -8,7 +8,8 @@ Both follow ``torchrl/envs/libs/libero.py`` and the key schema of :mod:`torchrl_
 =========================================  ==========================================================
 key                                        content
 =========================================  ==========================================================
-``("observation", "image")``               first camera, uint8 ``[3, H, W]``, upright (world up = image up)
+``("observation", "image")``               first non-wrist camera, uint8 ``[3, H, W]``, upright (world up = up)
+``("observation", "wrist_image")``         the wrist camera ``gripperPOV``, same format
 ``("observation", f"{camera}_image")``     every further camera (or the keys given in ``image_keys``)
 ``("observation", "state")``               robot proprio, float32 ``[4]`` (``[8]`` with the previous frame)
 ``("observation", "object_state")``        object poses + goal, float32 ``[17]`` (``[31]`` with the previous frame)
@@ -70,6 +71,7 @@ __all__ = [
     "MetaWorldEnv",
     "metaworld_task_specs",
     "metaworld_env_names",
+    "metaworld_camera_keys",
     "METAWORLD_SPLITS",
     "METAWORLD_CAMERAS",
 ]
@@ -328,6 +330,45 @@ def _env_name_of(env) -> str | None:
     return None
 
 
+#: MetaWorld's wrist camera (mounted on the gripper), mapped to ``keys.WRIST_IMAGE`` like robosuite's eye-in-hand.
+_WRIST_CAMERAS = ("gripperPOV",)
+
+
+def metaworld_camera_keys(cameras: Sequence[str], image_keys: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Map cameras to TensorDict keys with the same rule as the robosuite env.
+
+    The first camera that is not the wrist camera (``gripperPOV``) -> ``keys.IMAGE``; ``gripperPOV`` ->
+    ``keys.WRIST_IMAGE``; any other -> ``("observation", f"{camera}_image")``. ``image_keys`` overrides
+    the key of the cameras it names.
+
+    Raises:
+        ValueError: ``image_keys`` names a camera that is not rendered, or two cameras share a key.
+
+    Examples:
+        >>> metaworld_camera_keys(["corner", "gripperPOV", "topview"])
+        {'corner': ('observation', 'image'), 'gripperPOV': ('observation', 'wrist_image'), 'topview': ('observation', 'topview_image')}
+        >>> metaworld_camera_keys(["corner2"], image_keys={"corner2": "pixels"})
+        {'corner2': 'pixels'}
+    """
+    image_keys = dict(image_keys or {})
+    unknown = [c for c in image_keys if c not in cameras]
+    if unknown:
+        raise ValueError(f"image_keys names camera(s) {unknown} that are not rendered; cameras={list(cameras)}.")
+    out: dict[str, Any] = {}
+    main = wrist = False
+    for cam in cameras:
+        if cam in _WRIST_CAMERAS and not wrist:
+            key, wrist = keys.WRIST_IMAGE, True
+        elif cam not in _WRIST_CAMERAS and not main:
+            key, main = keys.IMAGE, True
+        else:
+            key = (keys.OBSERVATION, f"{cam}_image")
+        out[cam] = image_keys.get(cam, key)
+    if len(set(out.values())) != len(out):
+        raise ValueError(f"image_keys map two cameras to the same key: {out}.")
+    return out
+
+
 def _flag(value: bool) -> torch.Tensor:
     """A fresh bool tensor of shape (1,) (from_numpy: ~4x cheaper than torch.tensor([value]))."""
     return torch.from_numpy(np.array([bool(value)]))
@@ -359,9 +400,10 @@ class MetaWorldWrapper(_EnvWrapper):
     Keyword Args:
         tasks (sequence of metaworld.Task, optional): variations to draw one from per episode (seeded).
             Defaults to ``None``: keep the task already set on ``env`` (``env.set_task`` must have run).
-        cameras (sequence of str): cameras to render, from :data:`METAWORLD_CAMERAS`; the first one goes
-            to ``("observation", "image")``. ``()`` gives a state-only env that never creates a GL context.
-            Defaults to ``("corner",)``.
+        cameras (sequence of str): cameras to render, from :data:`METAWORLD_CAMERAS`. The first non-wrist
+            camera goes to ``("observation", "image")``, ``gripperPOV`` to ``("observation", "wrist_image")``,
+            others to ``("observation", f"{camera}_image")`` (:func:`metaworld_camera_keys`). ``()`` gives a
+            state-only env that never creates a GL context. Defaults to ``("corner",)``.
         image_size (int or (int, int)): frame height and width. Defaults to 64.
         image_keys (mapping, optional): camera name -> output key, overriding the defaults.
         goal_observable (bool): put the goal xyz in ``object_state`` (ML benchmarks hide it). Defaults to True.
@@ -438,18 +480,9 @@ class MetaWorldWrapper(_EnvWrapper):
             raise ValueError(f"render_quality must be one of {list(RENDER_QUALITIES)}, got {render_quality!r}.")
         if horizon is not None and int(horizon) < 1:
             raise ValueError(f"horizon must be a positive number of steps, got {horizon!r}.")
-        image_keys = dict(image_keys or {})
-        unknown = [c for c in image_keys if c not in cameras]
-        if unknown:
-            raise ValueError(f"image_keys names camera(s) {unknown} that are not rendered; cameras={list(cameras)}.")
         self.cameras = cameras
         self.image_size = _check_image_size(image_size)
-        self.image_keys = {
-            cam: image_keys.get(cam, keys.IMAGE if i == 0 else (keys.OBSERVATION, f"{cam}_image"))
-            for i, cam in enumerate(cameras)
-        }
-        if len(set(self.image_keys.values())) != len(self.image_keys):
-            raise ValueError(f"image_keys map two cameras to the same key: {self.image_keys}.")
+        self.image_keys = metaworld_camera_keys(cameras, image_keys)
         self.goal_observable = bool(goal_observable)
         self.include_previous_frame = bool(include_previous_frame)
         self.horizon = None if horizon is None else int(horizon)
@@ -733,7 +766,7 @@ class MetaWorldEnv(MetaWorldWrapper):
         >>> from torchrl_skills.envs.metaworld import MetaWorldEnv
         >>> env = MetaWorldEnv("pick-place-v3", cameras=("corner", "gripperPOV"), seed=0)  # doctest: +SKIP
         >>> td = env.reset()  # doctest: +SKIP
-        >>> td["observation", "image"].shape, td["observation", "gripperPOV_image"].shape  # doctest: +SKIP
+        >>> td["observation", "image"].shape, td["observation", "wrist_image"].shape  # doctest: +SKIP
         (torch.Size([3, 64, 64]), torch.Size([3, 64, 64]))
         >>> td["observation", "state"].shape, td["observation", "object_state"].shape  # doctest: +SKIP
         (torch.Size([4]), torch.Size([17]))

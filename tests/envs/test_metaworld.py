@@ -46,7 +46,7 @@ def test_check_env_specs_pixels(env):
     check_env_specs(env, seed=0)
     td = env.reset()
     assert td[keys.IMAGE].shape == (3, 64, 64) and td[keys.IMAGE].dtype == torch.uint8
-    assert td[keys.OBSERVATION, "gripperPOV_image"].shape == (3, 64, 64)
+    assert td[keys.WRIST_IMAGE].shape == (3, 64, 64)  # gripperPOV is the wrist camera, as robosuite's eye_in_hand
     assert td[keys.IMAGE].float().std() > 10  # a real frame, not a blank one
     assert env.action_spec.shape == (4,)
     assert torch.equal(env.action_spec.space.low, -torch.ones(4))
@@ -72,7 +72,7 @@ def test_check_env_specs_with_transforms():
     transforms = pytest.importorskip("torchrl_skills.envs.transforms")
     from torchrl.envs import TransformedEnv
 
-    e = MetaWorldEnv(TASK, cameras=("corner", "gripperPOV"), image_keys={"gripperPOV": keys.WRIST_IMAGE}, seed=0)
+    e = MetaWorldEnv(TASK, cameras=("corner", "gripperPOV"), seed=0)
     proprio = (keys.OBSERVATION, "proprio")
     t = TransformedEnv(
         e,
@@ -110,9 +110,11 @@ def test_layout_and_schema(env):
 
 
 def test_image_keys_mapping():
-    e = MetaWorldEnv(TASK, cameras=("corner2", "gripperPOV"), image_keys={"gripperPOV": keys.WRIST_IMAGE})
+    e = MetaWorldEnv(TASK, cameras=("gripperPOV", "corner2", "topview"), image_keys={"topview": "pixels"})
     td = e.reset()
     assert td[keys.IMAGE].shape == (3, 64, 64) and td[keys.WRIST_IMAGE].shape == (3, 64, 64)
+    assert td["pixels"].shape == (3, 64, 64)
+    assert not torch.equal(td[keys.IMAGE], td[keys.WRIST_IMAGE])
     e.close()
     e = MetaWorldEnv(TASK, cameras=("corner",), image_size=(48, 80))
     assert e.reset()[keys.IMAGE].shape == (3, 48, 80)
