@@ -78,5 +78,16 @@ def test_encoder_errors():
     enc = FitVidEncoder(**SMOKE)
     with pytest.raises(ValueError, match="built for images"):
         enc(torch.rand(2, 3, 32, 32))
+    with pytest.raises(ValueError, match="one image"):
+        enc(torch.rand(64, 64))
     with pytest.raises(TypeError, match="dtype"):
         enc(torch.zeros(2, 3, 64, 64, dtype=torch.int32))
+
+
+def test_unbatched_image_gives_unbatched_latent():
+    torch.manual_seed(0)
+    enc = FitVidEncoder(**SMOKE).eval()
+    x = torch.rand(2, 3, 64, 64)
+    z = enc(x[0])
+    assert z.shape == (16,)
+    torch.testing.assert_close(z, enc(x)[0])

@@ -35,6 +35,7 @@ def test_resnet18_shapes_and_normalisation():
     out = enc(x)
     assert out.shape == (2, 3, 32)
     torch.testing.assert_close(out, enc(x.float() / 255))
+    assert enc(x[0, 0]).shape == (32,)
     raw = ResNet18Encoder(latent_dim=None, imagenet_norm=False).eval()
     assert raw(torch.rand(2, 3, 84, 84)).shape == (2, 512)
 

@@ -22,7 +22,8 @@ representation (the posterior mean).
 Image convention (all encoders of this package): uint8 images in ``[0, 255]``
 are divided by 255; float images are taken to be in ``[0, 1]`` already (what
 torchrl's ``ToTensorImage`` produces). Inputs may have any number of leading
-batch dimensions, ``[*B, C, H, W]``.
+batch dimensions, ``[*B, C, H, W]``, including none (one unbatched image ``[C, H, W]``, as an
+unbatched env emits, gives a ``[latent_dim]`` output).
 
 Reference:
     Zhao, Karamcheti, Kollar, Finn, Liang, "What Makes Representation Learning
@@ -229,8 +230,8 @@ class FitVidEncoder(nn.Module):
         self.fc_scale = nn.Linear(flat, latent_dim) if variational else None
 
     def _features(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
-        if image.ndim < 4:
-            raise ValueError(f"expected an image batch [*B, C, H, W], got shape {tuple(image.shape)}")
+        if image.ndim < 3:
+            raise ValueError(f"expected images [*B, C, H, W] or one image [C, H, W], got shape {tuple(image.shape)}")
         batch = image.shape[:-3]
         x = to_float_image(image).reshape(-1, *image.shape[-3:])
         if x.shape[-3:] != (self.in_channels, self.image_size, self.image_size):

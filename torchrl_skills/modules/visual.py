@@ -12,7 +12,8 @@
 
 Image convention: uint8 ``[0, 255]`` is divided by 255, floats are taken to be in ``[0, 1]``; the
 ResNet encoders then apply the ImageNet mean/std normalisation R3M and torchvision use
-(``imagenet_norm=True``). Leading batch dimensions ``[*B, C, H, W]`` are flattened and restored.
+(``imagenet_norm=True``). Leading batch dimensions ``[*B, C, H, W]`` are flattened and restored;
+an unbatched image ``[C, H, W]`` gives an unbatched latent ``[D]``.
 
 R3M's checkpoint format (facebookresearch/r3m, also read by torchrl's ``R3MTransform``): a dict
 ``{"r3m": state_dict, ...}`` whose keys are prefixed ``module.convnet.`` (the ResNet),
@@ -82,8 +83,8 @@ class _ImageNetNorm(nn.Module):
 
 
 def _flatten_images(image: torch.Tensor, name: str) -> tuple[torch.Tensor, torch.Size]:
-    if image.ndim < 4 or image.shape[-3] != 3:
-        raise ValueError(f"{name} expects RGB images [*B, 3, H, W], got shape {tuple(image.shape)}")
+    if image.ndim < 3 or image.shape[-3] != 3:
+        raise ValueError(f"{name} expects RGB images [*B, 3, H, W] or one image [3, H, W], got shape {tuple(image.shape)}")
     return to_float_image(image).reshape(-1, *image.shape[-3:]), image.shape[:-3]
 
 
