@@ -131,3 +131,16 @@ def test_precompute_latents_matches_eval_forward():
     assert enc.training  # mode restored
     enc.eval()
     torch.testing.assert_close(z, enc(images))
+
+
+def test_r3m_untrusted_pickle_is_refused_unless_trusted(tmp_path):
+    import argparse
+
+    net = R3MEncoder(resize=None).convnet
+    sd = {R3M_PREFIX + k: v for k, v in net.state_dict().items()}
+    path = os.path.join(tmp_path, "pickled.pt")
+    # an arbitrary (non-allow-listed) Python object next to the weights
+    torch.save({"r3m": sd, "config": argparse.Namespace(lr=1e-4)}, path)
+    with pytest.raises(ValueError, match="trusted=True"):
+        load_r3m_state_dict(path)
+    assert set(load_r3m_state_dict(path, trusted=True)) == set(net.state_dict())

@@ -114,13 +114,15 @@ class ResNet18Encoder(nn.Module):
         return self.proj(self.convnet(self.norm(x))).reshape(*batch, self.latent_dim)
 
 
-def load_r3m_state_dict(path: str | os.PathLike, *, arch: str = "resnet18") -> dict[str, torch.Tensor]:
+def load_r3m_state_dict(
+    path: str | os.PathLike, *, arch: str = "resnet18", trusted: bool = False
+) -> dict[str, torch.Tensor]:
     """Reads an R3M checkpoint file and returns the ResNet (``convnet``) state dict.
 
     Accepted: R3M's own format ``{"r3m": {"module.convnet.<k>": ..., "module.lang_enc...": ...}}``;
     a bare state dict with the same ``module.convnet.`` prefix; or a bare torchvision ResNet state
     dict (``conv1.weight``, ...; ``fc.*`` entries are dropped). The file is read with
-    ``torch.load(weights_only=True)`` (no pickled code runs).
+    ``torch.load(weights_only=True)`` (no pickled code runs) unless ``trusted=True``.
 
     Args:
         path: the checkpoint file (e.g. R3M's ``r3m_18/model.pt``, downloaded by you beforehand).
@@ -128,6 +130,8 @@ def load_r3m_state_dict(path: str | os.PathLike, *, arch: str = "resnet18") -> d
     Keyword Args:
         arch (str): ``"resnet18"``, ``"resnet34"`` or ``"resnet50"`` (R3M's three models); used to
             check the keys and shapes. Defaults to ``"resnet18"``.
+        trusted (bool): allow arbitrary pickled objects in the file (``weights_only=False``); only for
+            files from a source you trust. Defaults to False.
 
     Returns:
         dict: a state dict that ``torchvision.models.<arch>()`` (with ``fc = Identity``) loads strictly.
@@ -152,11 +156,11 @@ def load_r3m_state_dict(path: str | os.PathLike, *, arch: str = "resnet18") -> d
             f"and pass its path (nothing is downloaded at run time)"
         )
     try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
+        raw = torch.load(path, map_location="cpu", weights_only=not trusted)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as err:
         raise ValueError(
-            f"{path}: could not be read as a torch checkpoint with weights_only=True ({err}); "
-            f"re-save it as {{'r3m': state_dict}} with torch.save"
+            f"{path}: could not be read as a torch checkpoint (weights_only={not trusted}): {err}; "
+            f"re-save it as {{'r3m': state_dict}} with torch.save, or pass trusted=True for a file you trust"
         ) from err
     if not isinstance(raw, Mapping):
         raise ValueError(f"{path}: expected a dict (R3M format {{'r3m': state_dict}}), got {type(raw).__name__}")
