@@ -53,6 +53,13 @@ def test_window_buffer_shapes_masks_boundaries(ds):
     assert seen == set(ds.episode_ids)
 
 
+def test_window_buffer_is_read_only(ds):
+    rb = ds.window_buffer(batch_size=2, slice_len=2)
+    with pytest.raises(ValueError, match="read-only"):
+        rb.extend(make_episode(3))
+    assert DemoDataset.open(ds.root).num_steps == sum(LENGTHS)
+
+
 def test_window_language_and_task_id(ds):
     batch = ds.window_buffer(batch_size=8, slice_len=3, seed=1).sample()
     langs = batch[keys.LANGUAGE]

@@ -109,6 +109,22 @@ def test_incomplete_dataset_is_detected_and_resumable(tmp_path):
     assert not (root / "chunks").exists()
 
 
+def test_resume_after_kill_during_consolidation(tmp_path):
+    root = tmp_path / "ds"
+    w = DemoWriter(root)
+    for i in range(3):
+        w.add_episode(make_episode(3 + i, seed=i))
+    (root / ".storage.tmp-999").mkdir()  # a consolidation that was killed half-way
+    (root / ".storage.tmp-999" / "junk.memmap").write_bytes(b"x" * 10)
+    del w
+    with pytest.raises(ValueError, match="incomplete"):
+        DemoDataset.open(root)
+    with DemoWriter(root, resume=True) as w:
+        pass
+    ds = DemoDataset.open(root)
+    assert ds.episode_lengths == [3, 4, 5] and sorted(os.listdir(root)) == ["metadata.json", "storage"]
+
+
 def test_resume_complete_dataset_appends(tmp_path):
     root = tmp_path / "ds"
     with DemoWriter(root) as w:

@@ -69,6 +69,9 @@ class DemoStorage(TensorStorage):
                                        batch_size=shape)
         return super().get(index)
 
+    def set(self, *args, **kwargs):  # noqa: D102
+        raise ValueError("DemoStorage is read-only (it maps a demo dataset on disk); write demos with DemoWriter")
+
 
 class _EnsureMask(Transform):
     """Add an all-True ``keys.MASK`` when the sampler wrote none (``strict_length=True`` windows are all full)."""
