@@ -51,8 +51,8 @@ class EnvTourConfig:
     """robosuite cameras (MetaWorld tasks use their env's default camera)."""
     image_size: int = 84
     """Square render size in pixels."""
-    steps: int = 120
-    """Steps rolled out per env (stops early when an episode ends)."""
+    steps: int = 200
+    """Steps rolled out per env (stops early when an episode ends); the PickPlaceCan expert needs about 185."""
     frames: int = 8
     """Frames per PNG strip, evenly spaced over the rollout."""
     policy: str = "expert"
@@ -86,7 +86,7 @@ def smoke() -> EnvTourConfig:
 
 
 def cpu() -> EnvTourConfig:
-    """A couple of minutes on 2 CPU cores: Lift, PickPlaceCan and MetaWorld pick-place at 84 px."""
+    """A few minutes on 2 CPU cores: Lift, PickPlaceCan and MetaWorld pick-place at 84 px, 200 steps each."""
     return EnvTourConfig()
 
 

@@ -258,6 +258,18 @@ def test_clean_interpreter_exit():
         assert bad not in proc.stderr, proc.stderr[-2000:]
 
 
+def test_gl_backend_selection_and_missing_library(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    assert _gl.setup_gl_backend() == "egl"
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert _gl.setup_gl_backend() == "osmesa"  # the user's choice is kept
+    monkeypatch.setattr(_gl.ctypes.util, "find_library", lambda name: None)
+    with pytest.raises(ImportError, match="libOSMesa.*cameras=\\(\\)"):
+        _gl.check_gl_backend()
+
+
 def test_bad_inputs_list_valid_names():
     with pytest.raises(ValueError, match="valid tasks: .*'Lift'"):
         RobosuiteEnv("Lfit", cameras=())
@@ -301,6 +313,7 @@ def test_serial_env():
         env.close()
 
 
+@pytest.mark.slow
 def test_other_robot():
     env = RobosuiteEnv("Lift", "Sawyer", cameras=())
     td = env.reset()
