@@ -294,3 +294,20 @@ def test_import_reads_demo_by_demo_in_numeric_order(lib, tmp_path, monkeypatch):
     monkeypatch.setattr(hdf5_mod, "_read_demo", spy)
     ds = import_libero(lib, tmp_path / "out")
     assert seen == ["demo_0", "demo_1", "demo_2", "demo_3"] and ds.num_episodes == 4
+
+
+def test_error_raw_robomimic_file_without_obs(tmp_path):
+    path = tmp_path / "demo.hdf5"
+    with h5py.File(path, "w") as f:
+        f.create_dataset("data/demo_0/states", data=np.zeros((3, 5)))
+        f.create_dataset("data/demo_0/actions", data=np.zeros((3, 7)))
+        f["data"].attrs["env_args"] = json.dumps({"env_name": "Lift"})
+        f["data"].attrs["repository_version"] = np.array([1, 4])  # non-scalar attrs are kept as lists
+    with pytest.raises(KeyError, match=r"demo.hdf5: data/demo_0 has no key 'obs'.*dataset_states_to_obs"):
+        import_robomimic(path, tmp_path / "out")
+    with h5py.File(path, "a") as f:
+        f.create_dataset("data/demo_0/obs/robot0_joint_pos", data=np.zeros((3, 7)))
+        f.create_dataset("data/demo_0/obs/robot0_gripper_qpos", data=np.zeros((3, 2)))
+    ds = import_robomimic(path, tmp_path / "out", image_keys=(), object_key=None)
+    assert ds.metadata["source"]["attrs"][0]["repository_version"] == [1, 4]
+    assert ds.td[keys.STATE].shape == (3, 9)

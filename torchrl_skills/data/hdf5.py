@@ -90,6 +90,16 @@ def sorted_demo_names(names: Iterable[str]) -> list[str]:
     return sorted(names, key=_demo_index)
 
 
+def _jsonable(v):
+    if isinstance(v, bytes):
+        return v.decode(errors="replace")
+    if isinstance(v, np.ndarray):
+        return [_jsonable(x) for x in v.tolist()] if v.dtype.kind in "SO" else v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v if isinstance(v, (str, int, float, bool, type(None), list, dict)) else str(v)
+
+
 def _as_str(x) -> str:
     return x.decode() if isinstance(x, bytes) else str(x)
 
@@ -199,7 +209,9 @@ def _read_demo(
         raise ValueError(f"{d.where}/actions has {int(bad.sum())} NaN or inf values (steps {steps}); "
                          "expected finite actions")
     if "obs" not in g:
-        raise KeyError(f"{d.where} has no key 'obs' (found: {sorted(g.keys())}); expected data/<demo>/obs/<key>")
+        raise KeyError(f"{d.where} has no key 'obs' (found: {sorted(g.keys())}); expected data/<demo>/obs/<key> "
+                       "(a raw robomimic demo.hdf5 holds only states: extract observations with robomimic's "
+                       "dataset_states_to_obs.py first)")
     obs = g["obs"]
     nxt = g["next_obs"] if "next_obs" in g else None
     T = d.T
@@ -315,9 +327,10 @@ def _import(
             for fi, path in enumerate(paths):
                 f = _open_h5(path)
                 try:
-                    attrs = {k: _as_str(v) if isinstance(v, (bytes, str)) else
-                             (v.item() if hasattr(v, "item") else v) for k, v in f["data"].attrs.items()}
-                    attrs.pop("bddl_file_content", None)
+                    attrs = {k: _jsonable(v) for k, v in f["data"].attrs.items() if k != "bddl_file_content"}
+                    if fmt == "libero" and flip is not None and attrs.get("macros_image_convention") == "opencv":
+                        logger.warning("%s: macros_image_convention is 'opencv' (images already upright) but "
+                                       "flip_images=%r flips them; pass flip_images=False", path, flip_images)
                     source["attrs"].append(attrs)
                     file_task, file_language = task_language(path, f)
                     demos = _demo_list(f, path, filter_key)
