@@ -246,6 +246,7 @@ def make_shift_spec(
     image_size: int | None = None,
     horizon: int | None = None,
     expert_noise: float | None = None,
+    suite: str | None = None,
 ) -> ShiftSpec:
     """The :class:`ShiftSpec` of one of Paper B's shifts (see the module docstring for the magnitudes).
 
@@ -258,6 +259,9 @@ def make_shift_spec(
         image_size: image size (default 64; Paper B uses 84 for RoboMimic, 64 for MetaWorld).
         horizon: episode step limit (default 100 for MetaWorld, 80 for robosuite Lift).
         expert_noise: the target's (and in-distribution source's) action noise (default 0.05, §4.4).
+        suite: the noise shift's simulator: ``"robosuite"`` (default: Lift, as Paper B) or ``"metaworld"`` (an ML10
+            test task; MetaWorld renders several times faster, which the CPU study uses). The other shifts have a
+            fixed suite (task / camera / colour: MetaWorld; morphology: robosuite) and reject a different one.
 
     Raises:
         ValueError: an unknown shift, or a target task the shift cannot use.
@@ -267,6 +271,23 @@ def make_shift_spec(
     noise = 0.05 if expert_noise is None else float(expert_noise)
     size = 64 if image_size is None else int(image_size)
     replace = dataclasses.replace
+    fixed = {"task": "metaworld", "camera": "metaworld", "color": "metaworld", "morphology": "robosuite"}
+    if suite is not None and suite not in _SUITES:
+        raise ValueError(f"suite must be one of {_SUITES}, got {suite!r}")
+    if suite is not None and shift in fixed and suite != fixed[shift]:
+        raise ValueError(f"the {shift} shift runs on {fixed[shift]} only; got suite={suite!r} (leave it None)")
+    if shift == "noise" and suite == "metaworld":
+        task = task or "drawer-open-v3"
+        if task not in ML10_TEST:
+            raise ValueError(f"the MetaWorld noise shift targets an ML10 test task, one of {list(ML10_TEST)}; got {task!r}")
+        target = CollectionSpec("metaworld", (task,), camera="corner", noise=noise, image_size=size,
+                                horizon=100 if horizon is None else int(horizon))
+        levels = (noise,) + NOISE_LEVELS[1:]
+        mags = tuple(f"{s:g}" for s in levels) + ("multi-op",)
+        sources = tuple(replace(target, noise=s) for s in levels) + (replace(target, variation="diverse"),)
+        desc = tuple(f"action noise std {s:g}" for s in levels) + (f"std {noise:g}, a random operator style per video",)
+        return ShiftSpec(shift=shift, target=target, magnitudes=mags, sources=sources, factors=("noise", "variation"),
+                         description=desc)
     if shift in ("task", "camera", "color"):
         task = task or "drawer-open-v3"
         if task not in ML10_TEST:

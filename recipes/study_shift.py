@@ -54,6 +54,8 @@ class DataConfig:
     horizon: Optional[int] = None
     #: target task (None: drawer-open-v3 for MetaWorld shifts, Lift for robosuite shifts)
     task: Optional[str] = None
+    #: simulator of the noise shift: robosuite (Lift, as Paper B) or metaworld (None: robosuite); others are fixed
+    suite: Optional[str] = None
     #: action-noise std of the expert in the target / in-distribution data (Paper B §4.4: 0.05)
     expert_noise: float = 0.05
     #: keep only successful downstream demos
@@ -205,14 +207,14 @@ def smoke() -> StudyShiftConfig:
 
 
 def cpu() -> StudyShiftConfig:
-    """A real but small study on a 2-core CPU: 20 videos, 25 demos, β-VAE only, 3 seeds (keep 2), 10 rollouts."""
+    """A real but small study on a 2-core CPU: 20 videos, 25 demos, β-VAE only, 3 seeds (keep 2), 5 rollouts each."""
     return StudyShiftConfig(
         shift="camera", logger="csv", run_dir="runs/study-shift-cpu",
         data=DataConfig(root="runs/data/shift-cpu", num_videos=20, val_demos=5, image_size=64),
-        pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=400, batch_frames=32),
-        bc=BCConfig(demo_counts=[25], hidden=[256] * 4, steps=600, batch_size=256, finetune_batch_size=32,
+        pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=300, batch_frames=32),
+        bc=BCConfig(demo_counts=[25], hidden=[256] * 4, steps=300, batch_size=256, finetune_batch_size=32,
                     num_checkpoints=3, num_seeds=3, keep_seeds=2),
-        eval=EvalConfig(episodes=10),
+        eval=EvalConfig(episodes=5),
     )
 
 
@@ -257,9 +259,9 @@ def _run(cfg: StudyShiftConfig) -> dict:
 
     t_start = time.perf_counter()
     seed_everything(cfg.seed)
-    suite_default = 84 if cfg.shift in ("noise", "morphology") else 64
-    spec = make_shift_spec(cfg.shift, task=cfg.data.task, image_size=cfg.data.image_size or suite_default,
-                           horizon=cfg.data.horizon, expert_noise=cfg.data.expert_noise)
+    robosuite = cfg.shift == "morphology" or (cfg.shift == "noise" and cfg.data.suite in (None, "robosuite"))
+    spec = make_shift_spec(cfg.shift, task=cfg.data.task, image_size=cfg.data.image_size or (84 if robosuite else 64),
+                           horizon=cfg.data.horizon, expert_noise=cfg.data.expert_noise, suite=cfg.data.suite)
     magnitudes = list(cfg.magnitudes) if cfg.magnitudes else list(spec.magnitudes)
     for m in magnitudes:
         spec.source(m)  # validates the label

@@ -164,3 +164,13 @@ def test_noise_shift_changes_only_the_actions():
         assert (b[keys.ACTION] - a[keys.ACTION]).abs().max() > 0.3
     finally:
         env.close()
+
+
+def test_metaworld_noise_shift_shares_the_camera_target():
+    noise = make_shift_spec("noise", suite="metaworld")
+    assert noise.target == make_shift_spec("camera").target  # same target demos and eval env
+    assert [noise.changed_fields(m) for m in noise.magnitudes[1:]] == [("noise",)] * 4 + [("variation",)]
+    with pytest.raises(ValueError, match="runs on metaworld only"):
+        make_shift_spec("camera", suite="robosuite")
+    with pytest.raises(ValueError, match="suite must be one of"):
+        make_shift_spec("noise", suite="libero")
