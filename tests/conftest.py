@@ -8,4 +8,5 @@ os.environ.setdefault("TORCHRL_SKILLS_NO_PROGRESS", "1")
 
 import torch  # noqa: E402
 
-torch.set_num_threads(2)
+# Tiny nets: one thread is faster than two (less sync overhead) and steadier on a shared 2-core box.
+torch.set_num_threads(1)

@@ -8,15 +8,6 @@ from torchrl_skills.modules import FITVID_PRESETS, FitVidEncoder, GaussianMLP, m
 from torchrl_skills.objectives import GaussianBCLoss
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _setup(seed=0):
     torch.manual_seed(seed)
     enc = FitVidEncoder(**FITVID_PRESETS["smoke"], image_size=32)

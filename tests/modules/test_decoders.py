@@ -7,15 +7,6 @@ from torchrl_skills.modules import FITVID_PRESETS, FitVidDecoder, FitVidEncoder
 SMOKE = FITVID_PRESETS["smoke"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.mark.parametrize("size", [64, 84])
 def test_decoder_mirrors_encoder(size):
     torch.manual_seed(0)

@@ -8,15 +8,6 @@ from torchrl_skills.modules.fitvid import fitvid_stage_sizes
 SMOKE = FITVID_PRESETS["smoke"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_block_structure_and_residual():
     torch.manual_seed(0)
     block = FitVidBlock(16)

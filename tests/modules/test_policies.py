@@ -8,15 +8,6 @@ from torchrl_skills import keys
 from torchrl_skills.modules import FITVID_PRESETS, POLICY_PRESETS, FitVidEncoder, GaussianMLP, make_gaussian_policy
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _td(n=4):
     return TensorDict(
         {keys.IMAGE: torch.randint(0, 256, (n, 3, 64, 64), dtype=torch.uint8), keys.STATE: torch.randn(n, 9),

@@ -9,15 +9,6 @@ from torchrl_skills.modules import R3MEncoder, ResNet18Encoder, load_r3m_state_d
 from torchrl_skills.modules.visual import R3M_PREFIX
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _r3m_file(tmp_path, net, extra=True, name="model.pt"):
     sd = {R3M_PREFIX + k: v.clone() for k, v in net.state_dict().items()}
     if extra:  # R3M's language heads, which must be ignored

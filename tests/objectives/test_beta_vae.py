@@ -11,15 +11,6 @@ from torchrl_skills.objectives.beta_vae import gaussian_kl_standard_normal
 P = FITVID_PRESETS["smoke"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _nets(seed=0):
     torch.manual_seed(seed)
     return FitVidEncoder(**P, variational=True), FitVidDecoder(**P)

@@ -10,15 +10,6 @@ from torchrl_skills.objectives.forward_prediction import action_chunks
 P = FITVID_PRESETS["smoke"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_action_chunks_against_loop():
     a = torch.randn(2, 9, 3)
     n = 4

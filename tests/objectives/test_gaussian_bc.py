@@ -8,15 +8,6 @@ from torchrl_skills.modules import FITVID_PRESETS, FitVidEncoder, GaussianMLP, m
 from torchrl_skills.objectives import GaussianBCLoss
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _data(B=3, T=4, A=4):
     torch.manual_seed(0)
     mask = torch.ones(B, T, dtype=torch.bool)

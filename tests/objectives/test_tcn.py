@@ -9,15 +9,6 @@ from torchrl_skills.modules import FITVID_PRESETS, FitVidEncoder
 from torchrl_skills.objectives import TCNLoss, sample_tcn_triplets
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny nets run faster on one thread; on a shared 2-core machine two threads spin (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_sampler_respects_order_masks_and_other_video():
     mask = torch.zeros(4, 12, dtype=torch.bool)
     mask[0, :12] = True
