@@ -276,7 +276,10 @@ class DemoWriter:
         if not isinstance(td, TensorDictBase):
             raise TypeError(f"add_episode expects a TensorDict with batch_size [T], got {type(td).__name__}")
         if td.batch_dims != 1:
-            raise ValueError(f"episode tensordict must have batch_size [T], got {list(td.batch_size)}")
+            raise ValueError(
+                f"episode tensordict must have batch_size [T], got {list(td.batch_size)}; split a batched rollout "
+                "[B, T] with td.unbind(0) and add each episode (trimmed at its first done) separately"
+            )
         T = td.batch_size[0]
         if T == 0:
             raise ValueError("episode is empty (batch_size [0]); expected at least one step")
