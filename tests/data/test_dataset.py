@@ -170,6 +170,10 @@ def test_filter_first_n_episode_td(ds):
     torch.testing.assert_close(t1.td[keys.ACTION][:9], ds.episode(1)[keys.ACTION])
     assert ds.first_n(2).td.batch_size == (sum(LENGTHS[:4]),)
     assert ds.filter(success=False).num_episodes == 0
+    assert ds.select([5, 1, 2]).episode_ids == [1, 2, 5]
+    assert ds.filter(tasks=["task_1"]).first_n(2).episode_ids == [1, 3]  # first n of each task of the subset
+    with pytest.raises(KeyError, match=r"episodes \[0\] are not in this dataset"):
+        t1.select([0, 1])
 
 
 def test_dataset_reopens_read_only_memmap(ds):

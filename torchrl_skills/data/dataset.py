@@ -371,6 +371,15 @@ class DemoDataset:
             keep &= torch.tensor([s is not None and bool(s) == success for s in self.episode_success], dtype=torch.bool)
         return self._subset(keep)
 
+    def select(self, episode_ids: Sequence[int]) -> "DemoDataset":
+        """The subset holding the given episode ids (kept in storage order)."""
+        wanted = torch.as_tensor(list(episode_ids), dtype=torch.int64)
+        ids = torch.as_tensor(self._ids, dtype=torch.int64)
+        missing = sorted(set(wanted.tolist()) - set(self._ids))
+        if missing:
+            raise KeyError(f"{self.root}: episodes {missing[:10]} are not in this dataset")
+        return self._subset(torch.isin(ids, wanted))
+
     def first_n(self, n: int, task: str | int | None = None) -> "DemoDataset":
         """The first ``n`` episodes (in write order) of ``task``, or of each task when ``task`` is None.
 
