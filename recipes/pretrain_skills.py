@@ -187,6 +187,8 @@ def main(cfg: PretrainSkillsConfig) -> dict:
     from torchrl_skills.objectives.parameterized_skills import ParameterizedSkillLoss
 
     start = time.time()
+    if cfg.optim.num_threads:
+        torch.set_num_threads(cfg.optim.num_threads)
     seed_everything(cfg.optim.seed)
     run_dir = Path(cfg.log.run_dir)
     save_config(cfg, run_dir / "config.json")

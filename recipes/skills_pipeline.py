@@ -162,18 +162,19 @@ def smoke() -> SkillsPipelineConfig:
 def cpu() -> SkillsPipelineConfig:
     """~20 min on a 2-core CPU: state features (proprio + padded object state + task id), Lift held out.
 
-    Pretrain on Stack / PickPlaceCan / PickPlaceMilk (10 demos each), finetune on 10 Lift demos, 3 finetuning
-    seeds from one pretraining run per method, 6 rollouts (<= 100 steps) after finetuning epochs 5, 10, 15.
+    Collect 12 demos each of Stack / PickPlaceCan / PickPlaceMilk (pretraining) and Lift (held out); pretrain each
+    method once (20 epochs), finetune on Lift with 3 seeds (30 epochs), 6 rollouts (<= 100 steps) after finetuning
+    epochs 10, 20 and 30.
     """
     skill, bc = _cpu_sizes(num_tasks=4, obj=23)
     return SkillsPipelineConfig(
         run_dir="runs/skills-pipeline",
         collect=CollectConfig(demos_per_task=12, horizon=300),
         skill_model=skill, bc_model=bc,
-        pretrain=OptimConfig(epochs=30, lr=1e-3, checkpoint_every=10, grad_clip=1.0),
-        finetune=OptimConfig(epochs=15, lr=1e-3, checkpoint_every=5, grad_clip=1.0),
+        pretrain=OptimConfig(epochs=20, lr=1e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
+        finetune=OptimConfig(epochs=30, lr=1e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
         pretrain_batch_size=4, finetune_batch_size=2, seeds=[95, 96, 97], pretrain_per_seed=False,
-        eval=EvalConfig(num_rollouts=6, max_steps=100, cameras=[], object_state_dim=23, every=5),
+        eval=EvalConfig(num_rollouts=6, max_steps=100, cameras=[], object_state_dim=23, every=10),
     )
 
 

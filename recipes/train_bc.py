@@ -128,6 +128,8 @@ def main(cfg: TrainBCConfig) -> dict:
     from torchrl_skills.objectives.bc import SequenceBCLoss
 
     start = time.time()
+    if cfg.optim.num_threads:
+        torch.set_num_threads(cfg.optim.num_threads)
     seed_everything(cfg.optim.seed)
     run_dir = Path(cfg.log.run_dir)
     save_config(cfg, run_dir / "config.json")

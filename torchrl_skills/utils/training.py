@@ -225,8 +225,12 @@ class OptimConfig:
     """Seed of the model init and the data order (paper: 95, 96, 97)."""
     device: str = "cpu"
     """Torch device."""
+    num_threads: int = 0
+    """torch CPU threads (0 = torch's default). 1 is ~8x faster than 2 on a 2-core CPU shared with other jobs."""
 
     def __post_init__(self):
+        if self.num_threads < 0:
+            raise ValueError(f"optim.num_threads must be >= 0 (0 = default), got {self.num_threads}")
         if self.epochs < 0:
             raise ValueError(f"optim.epochs must be >= 0, got {self.epochs}")
         if self.lr <= 0:
