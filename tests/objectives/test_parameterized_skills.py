@@ -224,3 +224,36 @@ def test_loss_metrics_are_detached_and_loss_is_finite():
             assert torch.isfinite(v)
         else:
             assert not v.requires_grad, key
+
+
+@pytest.mark.slow
+def test_pretraining_discovers_the_phase_boundary_of_two_phase_demos():
+    """π^A sees only random proprio, so it must read the phase from (k, z): q should switch skill at t = 10."""
+    torch.manual_seed(0)
+    cfg = tiny_skill_config(image_keys=(), q_hidden=32, prior_hidden=32, lstm_hidden=32, subpolicy_mlp=(32,),
+                            q_head_hidden=(32,), prior_head_hidden=(32,))
+    model = make_skill_model(cfg)
+    B, T = 12, 20
+    td = tiny_skill_batch(B, T, config=cfg, lengths=[T] * B)
+    c = torch.tensor([0.8, -0.5, 0.3])[td[keys.TASK_ID][:, 0, 0]]
+    arm = torch.zeros(B, T, 6)
+    arm[:, :10, 0] = c[:, None]
+    arm[:, 10:, 1] = -c[:, None]
+    grip = torch.ones(B, T, 1)
+    grip[:, :10] = -1
+    td[keys.ACTION] = torch.cat([arm + 0.05 * torch.randn_like(arm), grip], -1)
+    loss = ParameterizedSkillLoss.from_model(model)
+    opt = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    first = None
+    for _ in range(300):
+        out = loss(td)
+        first = out["nll"] if first is None else first
+        opt.zero_grad()
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        opt.step()
+    assert out["nll"] < first - 10
+    with torch.no_grad():
+        k = model.infer_skills(td.clone())["posterior", "skill", "index"]
+    switched = (k[:, 11:] != k[:, :1]).all(-1) & (k[:, :1] == k[:, 1:3]).all(-1)
+    assert switched.float().mean() >= 0.75, k
+    assert out["degenerate_switching"] == 0 and out["degenerate_constant"] == 0
