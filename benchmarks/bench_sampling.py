@@ -9,8 +9,10 @@ a warm page cache (the files were just written); the figures are per batch, medi
 
     python benchmarks/bench_sampling.py [--episodes 40] [--length 120] [--iters 30] [--no-gzip] [--dir /tmp/x]
 
-Fresh output tensors dominate the memmap side's cost (page faults on ~70 MB per batch): running with
-``THP_MEM_ALLOC_ENABLE=1`` (torch allocates CPU tensors on transparent huge pages) speeds it up about 2x here.
+Fresh output tensors dominate the memmap side's cost (page faults on ~70 MB per batch). A second pass (unless
+``--no-reuse-freed-memory``) calls :func:`torchrl_skills.data.reuse_freed_memory` so that glibc keeps freed blocks,
+and times both readers again in the same process. ``THP_MEM_ALLOC_ENABLE=1`` (torch allocates CPU tensors on
+transparent huge pages) has a similar effect.
 """
 from __future__ import annotations
 
@@ -113,6 +115,8 @@ def main() -> None:
     p.add_argument("--slice-len", type=int, default=50)
     p.add_argument("--iters", type=int, default=30)
     p.add_argument("--no-gzip", dest="gzip", action="store_false", help="skip the gzip-compressed HDF5 copy")
+    p.add_argument("--no-reuse-freed-memory", dest="reuse_freed_memory", action="store_false",
+                   help="skip the second pass with torchrl_skills.data.reuse_freed_memory()")
     p.add_argument("--dir", type=str, default=None, help="work directory (default: a temp dir, removed after)")
     args = p.parse_args()
     torch.manual_seed(0)
@@ -143,8 +147,6 @@ def main() -> None:
         rb = ds.window_buffer(batch_size=B, slice_len=L, seed=0)
         sample = rb.sample()
         assert sample[keys.IMAGE].shape == (B, L, 3, 84, 84)
-        mm = timeit(rb.sample, args.iters)
-        results = {"memmap window_buffer (batch_time)": mm}
         lengths = dict(zip(ds.episode_ids, ds.episode_lengths))
         gen = np.random.default_rng(0)
 
@@ -152,16 +154,30 @@ def main() -> None:
             eps = gen.choice(ds.episode_ids, size=B)
             return [(int(e), int(gen.integers(0, max(lengths[int(e)] - L, 0) + 1))) for e in eps]
 
-        for label, path in files.items():
-            with h5py.File(path, "r") as f:
-                batch = h5_batch(f, windows(), L)
-                assert batch["agentview_image"].shape == (B, L, 3, 84, 84)
-                results[f"h5py slices, {label}"] = timeit(lambda: h5_batch(f, windows(), L), args.iters)
-        base = statistics.median(mm)
-        print(f"{'reader':45s} {'ms/batch':>9s} {'batches/s':>10s} {'vs memmap':>10s}")
-        for label, times in results.items():
-            med = statistics.median(times)
-            print(f"{label:45s} {med * 1e3:9.1f} {1 / med:10.1f} {med / base:9.2f}x")
+        handles = {label: h5py.File(path, "r") for label, path in files.items()}
+
+        def run_all(phase: str) -> dict:
+            results = {f"memmap window_buffer (batch_time){phase}": timeit(rb.sample, args.iters)}
+            for label, f in handles.items():
+                assert h5_batch(f, windows(), L)["agentview_image"].shape == (B, L, 3, 84, 84)
+                results[f"h5py slices, {label}{phase}"] = timeit(lambda: h5_batch(f, windows(), L), args.iters)
+            return results
+
+        def show(results: dict) -> None:
+            base = statistics.median(next(iter(results.values())))
+            print(f"{'reader':58s} {'ms/batch':>9s} {'batches/s':>10s} {'vs memmap':>10s}")
+            for label, times in results.items():
+                med = statistics.median(times)
+                print(f"{label:58s} {med * 1e3:9.1f} {1 / med:10.1f} {med / base:9.2f}x")
+
+        show(run_all(""))
+        if args.reuse_freed_memory:
+            from torchrl_skills.data import reuse_freed_memory
+
+            print(f"reuse_freed_memory() -> {reuse_freed_memory()}  (glibc keeps freed blocks for the next batch)")
+            show(run_all(", reuse_freed_memory"))
+        for f in handles.values():
+            f.close()
     finally:
         if args.dir is None:
             shutil.rmtree(work, ignore_errors=True)
