@@ -49,27 +49,74 @@ def _inner_steps(env, n: int, actions: torch.Tensor) -> float:
     return n / (time.perf_counter() - t)
 
 
+def _policy_check(episodes: int) -> None:
+    import warnings
+
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from torchrl_skills.envs.metaworld import MetaWorldEnv, metaworld_env_names
+
+    warnings.filterwarnings("ignore", message="Constant")
+    total = wins = 0
+    for split in ("ML10-train", "ML10-test"):
+        for name in metaworld_env_names(split):
+            env = MetaWorldEnv(name, split=split, cameras=(), goal_observable=False, terminate_on_success=True, seed=0)
+            policy = ENV_POLICY_MAP[name]()
+            ok, lengths = 0, []
+            for _ in range(episodes):
+                td = env.reset()
+                for t in range(env.horizon):
+                    td["action"] = torch.as_tensor(policy.get_action(env.raw_obs), dtype=torch.float32)
+                    td = env.step(td)
+                    if td["next", "done"].item():
+                        break
+                    td = td["next"]
+                success = bool(td["next", "success"].item())
+                ok += success
+                if success:
+                    lengths.append(t + 1)
+            total += episodes
+            wins += ok
+            steps = f"{min(lengths)}-{max(lengths)}" if lengths else "-"
+            print(f"[policy] {split:10s} {name:26s} {ok}/{episodes} successes, steps to success {steps}")
+            env.close()
+    print(f"[policy] ML10 total: {wins}/{total}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--task", default="pick-place-v3")
     parser.add_argument("--steps", type=int, default=2000, help="steps per round for the step-rate figures")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--frames", type=int, default=100, help="frames per render-quality figure")
+    parser.add_argument(
+        "--policy-check",
+        type=int,
+        default=0,
+        metavar="EPISODES",
+        help="instead: run MetaWorld's scripted policies through the env on the 15 ML10 tasks (state only, "
+        "goal hidden in the output; the policy reads env.raw_obs) and print successes",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.policy_check:
+        _policy_check(args.policy_check)
+        return
 
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
-    from torchrl_skills.envs.metaworld import MetaWorldEnv, _make_variations
+    from torchrl_skills.envs.metaworld import MetaWorldEnv, MetaWorldWrapper, _make_variations
 
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(args.steps, 4)).astype(np.float32)
     actions_t = torch.from_numpy(actions)
 
     # ---------------------------------------------------------------- step rate, state only
+    # the same variation, start state and actions on both sides: identical physics (contacts cost time)
+    variation = _make_variations(args.task, False, 0)[0]
     raw = ALL_V3_ENVIRONMENTS[args.task]()
-    raw.set_task(_make_variations(args.task, False, 0)[0])
-    env = MetaWorldEnv(args.task, cameras=(), seed=0)
+    raw.set_task(variation)
+    env = MetaWorldWrapper(ALL_V3_ENVIRONMENTS[args.task](), tasks=[variation], cameras=(), seed=0)
     raw_rates, env_rates, inner_rates = [], [], []
     for _ in range(args.rounds):
         raw_rates.append(_raw_steps(raw, args.steps, actions))
@@ -84,6 +131,9 @@ def main() -> None:
 
     # ---------------------------------------------------------------- reset time
     n_reset = 20
+    env.close()
+    env = MetaWorldEnv(args.task, cameras=(), seed=0)
+    env.reset()
     t = time.perf_counter()
     for _ in range(n_reset):
         env.reset()

@@ -587,8 +587,10 @@ class MetaWorldWrapper(_EnvWrapper):
         model.vis.global_.offheight = max(model.vis.global_.offheight, h)
         fast = self.render_quality == "fast"
         if fast:
-            # read when the MjrContext is made: no MSAA buffers, no 4096^2 shadow map
+            # read when the MjrContext is made: no MSAA buffers, and no 4096^2 shadow map allocated
+            # (shadows are off below anyway; saves ~65 MB per env, the frame is bit-identical)
             model.vis.quality.offsamples = 0
+            model.vis.quality.shadowsize = 0
         viewer = OffScreenViewer(model, env.data, w, h)
         viewer = guard_gymnasium_viewer(viewer, fast=fast)
         if fast:

@@ -223,6 +223,7 @@ def test_horizon_truncates():
     e.close()
 
 
+@pytest.mark.filterwarnings("ignore:Constant")  # MetaWorld's policies warn about their own gains
 @pytest.mark.parametrize("task,split", [(TASK, "MT50"), ("drawer-open-v3", "ML10-test")])
 def test_scripted_policy_succeeds_and_terminates(task, split):
     from metaworld.policies import ENV_POLICY_MAP
