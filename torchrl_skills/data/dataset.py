@@ -426,7 +426,8 @@ class DemoDataset:
         ``traj_key=keys.EPISODE``, ``output_layout="batch_time"``). Each batch holds the stored entries plus
         ``keys.MASK`` (False on the padding of episodes shorter than ``slice_len``; padded steps repeat the last
         real step), ``keys.LANGUAGE`` and ``keys.TASK_ID``. As TorchRL's sampler does, ``keys.IS_INIT`` is set on
-        the first step of every window and ``("next", "truncated")`` at its end.
+        the first step of every window, and ``("collector", "slice_end")`` marks each window's last valid step (the
+        stored ``("next", "truncated")`` is left as on disk).
 
         Args:
             batch_size: number of windows per batch.
