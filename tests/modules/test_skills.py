@@ -237,3 +237,36 @@ def test_config_validation_and_paper_defaults():
 def test_masked_mean_ignores_non_finite_padding():
     x = torch.tensor([[1.0, 2.0, float("nan")]])
     assert masked_mean(x, torch.tensor([[True, True, False]]), -1).item() == 1.5
+
+
+def test_prev_action_option_acting_matches_training_and_rollout():
+    """With prior_prev_action=True, π^K/π^Z read a_{t-1}; the actor carries it and matches the sequence pass."""
+    model = _model(prior_prev_action=True)
+    cfg = model.config
+    td = tiny_skill_batch(2, 6, config=cfg)
+    seq = _sequence(model, td.clone())
+    # a_{t-1} matters: changing the action at t = 2 changes π^K from t = 3 on, not before
+    other = td.clone()
+    other[keys.ACTION][:, 2] = -other[keys.ACTION][:, 2]
+    seq2 = _sequence(model, other)
+    assert torch.allclose(seq2[PRIOR_LOGITS][:, :3], seq[PRIOR_LOGITS][:, :3])
+    assert not torch.allclose(seq2[PRIOR_LOGITS][:, 3], seq[PRIOR_LOGITS][:, 3])
+    actor = make_skill_actor(model, deterministic=True)
+    cur = td[:, 0].clone()
+    for t in range(6):
+        actor(cur)
+        assert torch.allclose(cur[PRIOR_LOGITS], seq[PRIOR_LOGITS][:, t], atol=1e-5), t
+        assert torch.allclose(cur[PRIOR_LOC], seq[PRIOR_LOC][:, t], atol=1e-5), t
+        if t + 1 < 6:
+            nxt = td[:, t + 1].clone()
+            nxt[keys.RECURRENT_STATE] = cur["next", keys.RECURRENT_STATE]
+            # teacher forcing: the demo action at t is what the next step must read
+            nxt[keys.RECURRENT_STATE, "prev_action"] = td[keys.ACTION][:, t]
+            cur = nxt
+    small = tiny_skill_config(state_dim=6, subpolicy_state_dim=6, arm_dim=3, num_tasks=0, prior_prev_action=True)
+    m2 = make_skill_model(small)
+    a2 = make_skill_actor(m2)
+    env = TransformedEnv(ToyVLAEnv(), a2.make_primers())
+    roll = env.rollout(5, a2, break_when_any_done=False)
+    assert torch.equal(roll[keys.RECURRENT_STATE, "prev_action"][1:], roll[keys.ACTION][:-1])
+    assert (roll[keys.RECURRENT_STATE, "prev_action"][0] == 0).all()

@@ -257,3 +257,9 @@ def test_pretraining_discovers_the_phase_boundary_of_two_phase_demos():
     switched = (k[:, 11:] != k[:, :1]).all(-1) & (k[:, :1] == k[:, 1:3]).all(-1)
     assert switched.float().mean() >= 0.75, k
     assert out["degenerate_switching"] == 0 and out["degenerate_constant"] == 0
+
+
+def test_prev_action_conditioning_trains_all_networks():
+    model, td = _setup(prior_prev_action=True)
+    g = _grads(model, ParameterizedSkillLoss.from_model(model)(td))
+    assert all(v > 0 for v in g.values()), g

@@ -11,8 +11,9 @@ Math lives in plain ``nn.Module``s (tensors in, tensors out):
 * :class:`DiscreteSkillPolicy` — π^K(k_t | s_1:t, l): causal GRU → MLP → logits ``[*B, T, K]``.
 * :class:`ContinuousSkillPolicy` — π^Z(z_t | s_1:t, k_t, l): causal GRU → MLP → (loc, scale) ``[*B, T, K, Z]``
   (indexed by k afterwards).
-  Both read the per-step feature (observations + task) only. The paper also conditions on a_1:t-1; like the
-  reference code (DEPS) we do not feed the previous action, so acting needs nothing but the observation.
+  By default both read the per-step feature (observations + task) only, like the reference code (DEPS), so
+  acting needs nothing but the observation. The paper also conditions on a_1:t-1: ``prior_prev_action=True``
+  appends a_{t-1} (zeros at t = 0); the actor then carries it in ``("recurrent_state", "prev_action")``.
 * :class:`Subpolicy` — π^A(a_t | s_1:t, k_t, z_t) on the *compressed* observation only (default: the proprio
   ``keys.STATE``); it never sees pixels or the task. ``variant="lstm"`` (the paper): LSTM over the proprio, z
   (and optionally a skill-index embedding) concatenated to its output, then the GMM + gripper head.
@@ -68,6 +69,8 @@ __all__ = [
     "HIDDEN_PI_Z",
     "HIDDEN_PI_A_H",
     "HIDDEN_PI_A_C",
+    "PREV_ACTION",
+    "PrevActionWriter",
     "VariationalNetwork",
     "DiscreteSkillPolicy",
     "ContinuousSkillPolicy",
@@ -109,6 +112,8 @@ HIDDEN_PI_K = (keys.RECURRENT_STATE, "pi_k")
 HIDDEN_PI_Z = (keys.RECURRENT_STATE, "pi_z")
 HIDDEN_PI_A_H = (keys.RECURRENT_STATE, "pi_a_h")
 HIDDEN_PI_A_C = (keys.RECURRENT_STATE, "pi_a_c")
+#: Previous action carried while acting when π^K/π^Z condition on a_{t-1} ([*B, action_dim]).
+PREV_ACTION = (keys.RECURRENT_STATE, "prev_action")
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim: int | Sequence[int]) -> torch.Tensor:
@@ -452,8 +457,24 @@ class _KeyedModule(TensorDictModuleBase):
             h = like.new_zeros(*batch_shape, *shape)
         is_init = td.get(self._tensor_keys.is_init, default=None)
         if is_init is not None:
-            h = torch.where(is_init.reshape(*batch_shape, 1, 1), torch.zeros_like(h), h)
+            h = torch.where(is_init.reshape(*batch_shape, *([1] * len(shape))), torch.zeros_like(h), h)
         return h
+
+    def _prior_input(self, td: TensorDictBase, feat: torch.Tensor, sequence: bool) -> torch.Tensor:
+        """The feature, with the previous action appended when ``prev_action_dim > 0`` (zeros at t = 0)."""
+        dim = getattr(self, "prev_action_dim", 0)
+        if not dim:
+            return feat
+        if sequence:
+            a = self._get(td, "action").to(feat.dtype)
+            prev = torch.cat([torch.zeros_like(a[..., :1, :]), a[..., :-1, :]], -2)
+        else:
+            prev = self._hidden(td, "prev_action", feat.shape[:-1], (dim,), feat)
+        if prev.shape[-1] != dim:
+            raise ValueError(
+                f"{type(self).__name__}: previous action has {prev.shape[-1]} dims, expected prev_action_dim={dim}."
+            )
+        return torch.cat([feat, prev.to(feat.dtype)], -1)
 
     def hidden_specs(self) -> dict:
         """``{hidden key: shape}`` of the recurrent state this module carries while acting."""
@@ -555,15 +576,18 @@ class DiscreteSkillModule(_KeyedModule):
         is_init: object = keys.IS_INIT
         hidden: object = HIDDEN_PI_K
         logits: object = PRIOR_LOGITS
+        action: object = keys.ACTION
+        prev_action: object = PREV_ACTION
 
-    def __init__(self, net: DiscreteSkillPolicy) -> None:
+    def __init__(self, net: DiscreteSkillPolicy, *, prev_action_dim: int = 0) -> None:
         super().__init__()
         self.net = net
+        self.prev_action_dim = prev_action_dim
         self._init_keys()
 
     def _update_keys(self) -> None:
         k = self._tensor_keys
-        self.in_keys = [k.feature, k.is_init, k.hidden]
+        self.in_keys = [k.feature, k.is_init, k.hidden] + ([k.action, k.prev_action] if self.prev_action_dim else [])
         self.out_keys = [k.logits, _next(k.hidden)]
 
     def hidden_specs(self) -> dict:
@@ -573,12 +597,12 @@ class DiscreteSkillModule(_KeyedModule):
         k = self._tensor_keys
         feat = self._get(tensordict, "feature")
         if _is_sequence_mode():
-            logits, _ = self.net(feat)
+            logits, _ = self.net(self._prior_input(tensordict, feat, True))
             tensordict.set(k.logits, logits)
             return tensordict
         batch = feat.shape[:-1]
         h = self._hidden(tensordict, "hidden", batch, self.net.hidden_shape, feat)
-        logits, hn = self.net(feat.unsqueeze(-2), h)
+        logits, hn = self.net(self._prior_input(tensordict, feat, False).unsqueeze(-2), h)
         tensordict.set(k.logits, logits.squeeze(-2))
         tensordict.set(_next(k.hidden), hn)
         return tensordict
@@ -608,15 +632,18 @@ class ContinuousSkillModule(_KeyedModule):
         hidden: object = HIDDEN_PI_Z
         loc: object = PRIOR_LOC
         scale: object = PRIOR_SCALE
+        action: object = keys.ACTION
+        prev_action: object = PREV_ACTION
 
-    def __init__(self, net: ContinuousSkillPolicy) -> None:
+    def __init__(self, net: ContinuousSkillPolicy, *, prev_action_dim: int = 0) -> None:
         super().__init__()
         self.net = net
+        self.prev_action_dim = prev_action_dim
         self._init_keys()
 
     def _update_keys(self) -> None:
         k = self._tensor_keys
-        self.in_keys = [k.feature, k.is_init, k.hidden]
+        self.in_keys = [k.feature, k.is_init, k.hidden] + ([k.action, k.prev_action] if self.prev_action_dim else [])
         self.out_keys = [k.loc, k.scale, _next(k.hidden)]
 
     def hidden_specs(self) -> dict:
@@ -626,13 +653,13 @@ class ContinuousSkillModule(_KeyedModule):
         k = self._tensor_keys
         feat = self._get(tensordict, "feature")
         if _is_sequence_mode():
-            loc, scale, _ = self.net(feat)
+            loc, scale, _ = self.net(self._prior_input(tensordict, feat, True))
             tensordict.set(k.loc, loc)
             tensordict.set(k.scale, scale)
             return tensordict
         batch = feat.shape[:-1]
         h = self._hidden(tensordict, "hidden", batch, self.net.hidden_shape, feat)
-        loc, scale, hn = self.net(feat.unsqueeze(-2), h)
+        loc, scale, hn = self.net(self._prior_input(tensordict, feat, False).unsqueeze(-2), h)
         tensordict.set(k.loc, loc.squeeze(-3))
         tensordict.set(k.scale, scale.squeeze(-3))
         tensordict.set(_next(k.hidden), hn)
@@ -682,6 +709,45 @@ class SelectSkillModule(_KeyedModule):
         g = idx[..., None, None].expand(*idx.shape, 1, loc.shape[-1])
         tensordict.set(k.out_loc, loc.gather(-2, g).squeeze(-2))
         tensordict.set(k.out_scale, scale.gather(-2, g).squeeze(-2))
+        return tensordict
+
+
+class PrevActionWriter(_KeyedModule):
+    """Last link of the acting chain when π^K/π^Z condition on a_{t-1}: copies ``action`` to
+    ``("next", prev_action)`` so that the next step reads it (its primer initialises it to zeros).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_skills import keys
+        >>> w = PrevActionWriter(7)
+        >>> w(TensorDict({keys.ACTION: torch.ones(2, 7)}, [2]))["next", "recurrent_state", "prev_action"].shape
+        torch.Size([2, 7])
+    """
+
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        """Keys read (action) and written (("next", prev_action))."""
+
+        action: object = keys.ACTION
+        prev_action: object = PREV_ACTION
+        is_init: object = keys.IS_INIT
+
+    def __init__(self, action_dim: int) -> None:
+        super().__init__()
+        self.action_dim = action_dim
+        self._init_keys()
+
+    def _update_keys(self) -> None:
+        k = self._tensor_keys
+        self.in_keys = [k.action]
+        self.out_keys = [_next(k.prev_action)]
+
+    def hidden_specs(self) -> dict:
+        return {self._tensor_keys.prev_action: (self.action_dim,)}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(_next(self._tensor_keys.prev_action), self._get(tensordict, "action"))
         return tensordict
 
 
@@ -825,6 +891,8 @@ class SkillModelConfig:
     """π^K/π^Z: GRU layers (DEPS: 2)."""
     prior_head_hidden: tuple = (1024, 1024)
     """π^K/π^Z: head hidden layers."""
+    prior_prev_action: bool = False
+    """π^K/π^Z also read a_{t-1} (zeros at t = 0), as the paper's a_1:t-1; DEPS (default) does not."""
     param_min_scale: float = 1e-3
     """Floor on the std of q(z) and π^Z(z)."""
     subpolicy: str = "lstm"
@@ -949,14 +1017,15 @@ def make_skill_model(cfg: SkillModelConfig | None = None) -> SkillModel:
         F_dim + cfg.action_dim, cfg.num_skills, cfg.param_dim, hidden_size=cfg.q_hidden, num_layers=cfg.q_layers,
         head_hidden=cfg.q_head_hidden, n_param_sets=cfg.n_param_sets, min_scale=cfg.param_min_scale,
     ))
+    prev = cfg.action_dim if cfg.prior_prev_action else 0
     pi_k = DiscreteSkillModule(DiscreteSkillPolicy(
-        F_dim, cfg.num_skills, hidden_size=cfg.prior_hidden, num_layers=cfg.prior_layers,
+        F_dim + prev, cfg.num_skills, hidden_size=cfg.prior_hidden, num_layers=cfg.prior_layers,
         head_hidden=cfg.prior_head_hidden,
-    ))
+    ), prev_action_dim=prev)
     pi_z = ContinuousSkillModule(ContinuousSkillPolicy(
-        F_dim, cfg.num_skills, cfg.param_dim, hidden_size=cfg.prior_hidden, num_layers=cfg.prior_layers,
+        F_dim + prev, cfg.num_skills, cfg.param_dim, hidden_size=cfg.prior_hidden, num_layers=cfg.prior_layers,
         head_hidden=cfg.prior_head_hidden, min_scale=cfg.param_min_scale,
-    ))
+    ), prev_action_dim=prev)
     pi_a = SubpolicyModule(Subpolicy(
         cfg.subpolicy_state_dim, cfg.param_dim, variant=cfg.subpolicy, num_skills=cfg.num_skills,
         skill_embed_dim=cfg.skill_embed_dim, lstm_hidden=cfg.lstm_hidden, markov_dim=cfg.markov_dim,
@@ -1046,4 +1115,13 @@ def make_skill_actor(model: SkillModel, *, deterministic: bool = False) -> Skill
         in_keys=pia.dist_keys(), out_keys=[keys.ACTION], distribution_class=GMMGripperDistribution,
         default_interaction_type=it,
     )
-    return SkillActor(model.encoder, pik, sample_k, piz, select, sample_z, pia, sample_a, return_composite=True)
+    chain = [model.encoder, pik, sample_k, piz, select, sample_z, pia, sample_a]
+    if pik.prev_action_dim or piz.prev_action_dim:
+        if pik.tensor_keys.prev_action != piz.tensor_keys.prev_action:
+            raise ValueError(
+                f"make_skill_actor: π^K and π^Z read the previous action from different keys "
+                f"({pik.tensor_keys.prev_action!r}, {piz.tensor_keys.prev_action!r}); use one key."
+            )
+        dim = max(pik.prev_action_dim, piz.prev_action_dim)
+        chain.append(PrevActionWriter(dim).set_keys(prev_action=pik.tensor_keys.prev_action))
+    return SkillActor(*chain, return_composite=True)
