@@ -6,7 +6,7 @@ from torchrl_skills.modules.encoders import (  # noqa: E402
 )
 from torchrl_skills.modules.heads import GMMGripperDistribution, GMMGripperHead  # noqa: E402
 from torchrl_skills.modules.skills import (  # noqa: E402
-    ContinuousSkillModule, ContinuousSkillPolicy, DiscreteSkillModule, DiscreteSkillPolicy, SelectSkillModule,
+    ContinuousSkillModule, ContinuousSkillPolicy, DiscreteSkillModule, DiscreteSkillPolicy, PrevActionWriter, SelectSkillModule,
     SkillActor, SkillModel, SkillModelConfig, Subpolicy, SubpolicyModule, VariationalModule, VariationalNetwork,
     make_skill_actor, make_skill_model,
 )
@@ -15,7 +15,7 @@ __all__ += [
     "MLPEncoder", "ObservationEncoder", "ResNet18SpatialSoftmax", "SmallConvEncoder", "SpatialSoftmax",
     "make_camera_encoder", "GMMGripperDistribution", "GMMGripperHead",
     "ContinuousSkillModule", "ContinuousSkillPolicy", "DiscreteSkillModule", "DiscreteSkillPolicy",
-    "SelectSkillModule", "SkillActor", "SkillModel", "SkillModelConfig", "Subpolicy", "SubpolicyModule",
+    "PrevActionWriter", "SelectSkillModule", "SkillActor", "SkillModel", "SkillModelConfig", "Subpolicy", "SubpolicyModule",
     "VariationalModule", "VariationalNetwork", "make_skill_actor", "make_skill_model",
 ]
 from torchrl_skills.modules.bc import (  # noqa: E402
