@@ -261,21 +261,46 @@ def _check_task(task: str, split: str) -> str:
     return name
 
 
-@functools.lru_cache(maxsize=128)
+_VARIATIONS: dict[tuple[str, int], tuple] = {}
+
+
 def _make_variations(env_name: str, goal_hidden: bool, benchmark_seed: int | None) -> tuple:
-    """The 50 ``metaworld.Task`` variations of one env (MetaWorld's own generator, as in MT1 / ML1)."""
+    """The 50 ``metaworld.Task`` variations of one env (MetaWorld's own generator, as in MT1 / ML1).
+
+    The object / goal positions depend only on the env and the seed (MetaWorld draws them from the seeded
+    global numpy RNG; the ML/MT override only sets ``partially_observable``), so one generator run per
+    (env, seed) is cached per process and serves both: the ML tasks are the MT tasks re-encoded with
+    ``partially_observable=True``, byte-for-byte what ``metaworld._make_tasks`` gives with the ML override.
+    ``benchmark_seed=None`` draws fresh variations every call (not cached).
+    """
     _require_metaworld()
+    import pickle
     from collections import OrderedDict
 
     import metaworld
     from metaworld import env_dict
 
-    cls = env_dict.ALL_V3_ENVIRONMENTS[env_name]
-    override = metaworld._ML_OVERRIDE if goal_hidden else metaworld._MT_OVERRIDE
-    tasks = metaworld._make_tasks(
-        OrderedDict([(env_name, cls)]), {env_name: env_dict.ML1_ARGS_KWARGS[env_name]}, override, seed=benchmark_seed
-    )
-    return tuple(tasks)
+    base = _VARIATIONS.get((env_name, benchmark_seed)) if benchmark_seed is not None else None
+    if base is None:
+        cls = env_dict.ALL_V3_ENVIRONMENTS[env_name]
+        base = tuple(
+            metaworld._make_tasks(
+                OrderedDict([(env_name, cls)]),
+                {env_name: env_dict.ML1_ARGS_KWARGS[env_name]},
+                metaworld._MT_OVERRIDE,
+                seed=benchmark_seed,
+            )
+        )
+        if benchmark_seed is not None:
+            _VARIATIONS[(env_name, benchmark_seed)] = base
+    if not goal_hidden:
+        return base
+    hidden = []
+    for task in base:
+        data = pickle.loads(task.data)
+        data.update(metaworld._ML_OVERRIDE)
+        hidden.append(metaworld.Task(env_name=task.env_name, data=pickle.dumps(data)))
+    return tuple(hidden)
 
 
 def metaworld_task_specs() -> list:

@@ -195,6 +195,19 @@ def test_new_variation_per_episode():
     e.close()
 
 
+def test_variations_are_metaworlds_own():
+    """The per-episode variations are exactly MetaWorld's MT1 tasks (and the ML ones the same, goal hidden)."""
+    import metaworld
+
+    from torchrl_skills.envs.metaworld import _make_variations
+
+    mt1 = metaworld.MT1(TASK, seed=0).train_tasks
+    assert [t.data for t in _make_variations(TASK, False, 0)] == [t.data for t in mt1]
+    hidden = [pickle.loads(t.data) for t in _make_variations(TASK, True, 0)]
+    assert all(h["partially_observable"] for h in hidden)
+    assert all(np.array_equal(h["rand_vec"], pickle.loads(t.data)["rand_vec"]) for h, t in zip(hidden, mt1))
+
+
 def test_goal_observable_on_off():
     hidden = MetaWorldEnv("drawer-open-v3", split="ML10-test", cameras=(), goal_observable=False, seed=0)
     shown = MetaWorldEnv("drawer-open-v3", split="ML10-test", cameras=(), goal_observable=True, seed=0)
@@ -321,8 +334,6 @@ def test_interpreter_exits_cleanly_with_live_envs():
 def test_wrapper_around_live_env():
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
-    tasks = MetaWorldEnv.__new__(MetaWorldEnv)  # not built: only borrow the cached variations
-    del tasks
     from torchrl_skills.envs.metaworld import _make_variations
 
     variations = _make_variations(TASK, False, 0)
