@@ -5,20 +5,15 @@
 :class:`~torchrl.envs.ParallelEnv` should spawn (``functools.partial(MetaWorldEnv, "pick-place-v3", ...)``).
 Both follow ``torchrl/envs/libs/libero.py`` and the key schema of :mod:`torchrl_skills.keys`:
 
-=========================================  ==========================================================
-key                                        content
-=========================================  ==========================================================
-``("observation", "image")``               first non-wrist camera, uint8 ``[3, H, W]``, upright (world up = up)
-``("observation", "wrist_image")``         the wrist camera ``gripperPOV``, same format
-``("observation", f"{camera}_image")``     every further camera (or the keys given in ``image_keys``)
-``("observation", "state")``               robot proprio, float32 ``[4]`` (``[8]`` with the previous frame)
-``("observation", "object_state")``        object poses + goal, float32 ``[17]`` (``[31]`` with the previous frame)
-``"language_instruction"``                 task text (NonTensor)
-``"success"``                              bool ``[1]``, MetaWorld's ``info["success"]``
-``"task_id"``                              int64 ``[1]``, only when ``task_id`` is given
-``"reward"``                               float32 ``[1]``, MetaWorld's dense (v2) reward, in [0, 10]
-``"done"`` / ``"terminated"`` / ``"truncated"``  bool ``[1]``; truncated when the horizon is reached
-=========================================  ==========================================================
+* ``("observation", "image")``: the first non-wrist camera, uint8 ``[3, H, W]``, upright (world up = up);
+* ``("observation", "wrist_image")``: the wrist camera ``gripperPOV``, same format;
+* ``("observation", f"{camera}_image")``: every further camera (or the keys given in ``image_keys``);
+* ``("observation", "state")``: robot proprio, float32 ``[4]`` (``[8]`` with the previous frame);
+* ``("observation", "object_state")``: object poses + goal, float32 ``[17]`` (``[31]`` with the previous frame);
+* ``"language_instruction"``: task text (NonTensor); ``"success"``: bool ``[1]``, MetaWorld's ``info["success"]``;
+* ``"task_id"``: int64 ``[1]``, only when ``task_id`` is given;
+* ``"reward"``: float32 ``[1]``, MetaWorld's dense (v2) reward, in [0, 10];
+* ``"done"`` / ``"terminated"`` / ``"truncated"``: bool ``[1]``; truncated when the horizon is reached.
 
 The 39-d MetaWorld observation is ``[hand xyz (3), gripper opening (1), objects (14), the same 18 for the
 previous frame, goal xyz (3)]``. It is split as
@@ -47,7 +42,7 @@ without EGL errors. ``render_quality="fast"`` (default) turns MSAA, reflections 
 
 Reference:
     Yu et al., "Meta-World: A Benchmark and Evaluation for Multi-Task and Meta Reinforcement Learning",
-    CoRL 2019 (https://arxiv.org/abs/1910.10897); McLean et al., "Meta-World+", 2025 (v3 tasks).
+    CoRL 2019 (https://arxiv.org/abs/1910.10897); v3 tasks from https://github.com/Farama-Foundation/Metaworld.
     Used by Zhao et al., "What Makes Representation Learning from Videos Hard for Control?" (ML10, 64x64).
 """
 from __future__ import annotations
