@@ -136,7 +136,7 @@ def _cpu_sizes(num_tasks: int, obj: int):
     skill = _model_config(
         num_skills=6, param_dim=2, image_keys=(), state_dim=9, object_state_dim=obj, num_tasks=num_tasks,
         task_embed_dim=8, q_hidden=64, q_layers=1, q_head_hidden=(64,), prior_hidden=64, prior_layers=1,
-        prior_head_hidden=(64,), lstm_hidden=64, subpolicy_mlp=(128,), n_components=1,
+        prior_head_hidden=(64,), lstm_hidden=64, subpolicy_mlp=(128,), n_components=1, action_min_scale=0.05,
     )
     return skill, BCModelConfig.like(skill)
 
@@ -160,21 +160,21 @@ def smoke() -> SkillsPipelineConfig:
 
 
 def cpu() -> SkillsPipelineConfig:
-    """~20 min on a 2-core CPU: state features (proprio + padded object state + task id), Lift held out.
+    """~25 min on a 2-core CPU: state features (proprio + padded object state + task id), Lift held out.
 
     Collect 12 demos each of Stack / PickPlaceCan / PickPlaceMilk (pretraining) and Lift (held out); pretrain each
-    method once (20 epochs), finetune on Lift with 3 seeds (30 epochs), 6 rollouts (<= 100 steps) after finetuning
-    epochs 10, 20 and 30.
+    method once (30 epochs), finetune on Lift with 3 seeds (150 epochs = 900 steps of batch 2), 6 rollouts
+    (<= 100 steps) after finetuning epochs 50, 100 and 150. GMM std floor 0.05 (see BCModelConfig.min_scale).
     """
     skill, bc = _cpu_sizes(num_tasks=4, obj=23)
     return SkillsPipelineConfig(
         run_dir="runs/skills-pipeline",
         collect=CollectConfig(demos_per_task=12, horizon=300),
         skill_model=skill, bc_model=bc,
-        pretrain=OptimConfig(epochs=20, lr=1e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
-        finetune=OptimConfig(epochs=30, lr=1e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
+        pretrain=OptimConfig(epochs=30, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
+        finetune=OptimConfig(epochs=150, lr=3e-3, checkpoint_every=50, grad_clip=1.0, num_threads=1),
         pretrain_batch_size=4, finetune_batch_size=2, seeds=[95, 96, 97], pretrain_per_seed=False,
-        eval=EvalConfig(num_rollouts=6, max_steps=100, cameras=[], object_state_dim=23, every=10),
+        eval=EvalConfig(num_rollouts=6, max_steps=100, cameras=[], object_state_dim=23, every=50),
     )
 
 

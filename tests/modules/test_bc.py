@@ -74,3 +74,18 @@ def test_errors_and_primers():
         make_bc_actor(ObservationEncoder(state_dim=2), action_dim=1)
     names = [type(t).__name__ for t in bc_primers(_actor())]
     assert names == ["InitTracker", "TensorDictPrimer"]
+
+
+def test_config_like_skill_model_and_min_scale():
+    from torchrl_skills.modules.bc import BCModelConfig, make_bc_model
+    from torchrl_skills.testing.nets import tiny_skill_config
+
+    cfg = BCModelConfig.like(tiny_skill_config(action_min_scale=0.05), head_hidden=(8,))
+    assert cfg.image_keys == (keys.IMAGE,) and cfg.num_tasks == 3 and cfg.min_scale == 0.05 and cfg.lstm_hidden == 16
+    actor = make_bc_model(BCModelConfig(image_keys=(), state_dim=5, lstm_hidden=8, head_hidden=(), min_scale=0.5))
+    td = TensorDict({keys.STATE: torch.zeros(2, 5), keys.IS_INIT: torch.ones(2, 1, dtype=torch.bool)}, [2])
+    assert (actor(td)[BC_DIST["scale"]] >= 0.5).all()
+    with pytest.raises(ValueError, match="min_scale must be > 0"):
+        BCModelConfig(min_scale=0.0)
+    with pytest.raises(ValueError, match="camera must be"):
+        BCModelConfig(camera="vit")

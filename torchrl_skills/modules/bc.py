@@ -103,8 +103,13 @@ class BCModelConfig:
     """Continuous action dims (robosuite OSC: 6)."""
     gripper: bool = True
     """Model the last action dim as a 2-way gripper categorical."""
+    min_scale: float = 1e-4
+    """Floor on the GMM std (LIBERO: 1e-4). A larger floor (e.g. 0.05) keeps the NLL from being won by collapsing
+    the scale of near-constant action dims, which small runs otherwise do instead of fitting the means."""
 
     def __post_init__(self) -> None:
+        if self.min_scale <= 0:
+            raise ValueError(f"BCModelConfig.min_scale must be > 0, got {self.min_scale}")
         for name in ("lstm_hidden", "lstm_layers", "n_components", "arm_dim"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"BCModelConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -125,6 +130,8 @@ class BCModelConfig:
             values["lstm_hidden"] = skill_config.lstm_hidden
         if hasattr(skill_config, "subpolicy_mlp"):
             values["head_hidden"] = tuple(skill_config.subpolicy_mlp)
+        if hasattr(skill_config, "action_min_scale"):
+            values["min_scale"] = skill_config.action_min_scale
         values.update(overrides)
         return cls(**values)
 
@@ -147,7 +154,7 @@ def make_bc_model(cfg: BCModelConfig | None = None) -> ProbabilisticTensorDictSe
     )
     return make_bc_actor(
         encoder, action_dim=cfg.arm_dim + (1 if cfg.gripper else 0), gripper=cfg.gripper, hidden_size=cfg.lstm_hidden,
-        num_layers=cfg.lstm_layers, n_components=cfg.n_components, head_hidden=cfg.head_hidden,
+        num_layers=cfg.lstm_layers, n_components=cfg.n_components, head_hidden=cfg.head_hidden, min_scale=cfg.min_scale,
     )
 
 
@@ -160,6 +167,7 @@ def make_bc_actor(
     num_layers: int = 1,
     n_components: int = 5,
     head_hidden: Sequence[int] = (1024, 1024),
+    min_scale: float = 1e-4,
     action_key=keys.ACTION,
     feature_key=keys.FEATURE,
 ) -> ProbabilisticTensorDictSequential:
@@ -176,6 +184,7 @@ def make_bc_actor(
         num_layers: LSTM layers (paper: 1).
         n_components: GMM components (LIBERO: 5).
         head_hidden: head MLP sizes (paper: two layers of 1024).
+        min_scale: floor on the GMM std.
         action_key: where the action is written.
         feature_key: the encoder's output entry.
 
@@ -194,7 +203,8 @@ def make_bc_actor(
         input_size=int(feature_dim), hidden_size=hidden_size, num_layers=num_layers,
         in_keys=[feature_key, *BC_RECURRENT], out_keys=[BC_HIDDEN, *[("next", *k) for k in BC_RECURRENT]],
     )
-    head = GMMGripperHead(hidden_size, arm_dim=arm_dim, n_components=n_components, hidden=tuple(head_hidden), gripper=gripper)
+    head = GMMGripperHead(hidden_size, arm_dim=arm_dim, n_components=n_components, hidden=tuple(head_hidden),
+                          gripper=gripper, min_scale=min_scale)
     dist_keys = BC_DIST if gripper else {k: v for k, v in BC_DIST.items() if k != "gripper_logits"}
     head_module = TensorDictModule(head if gripper else _DropNone(head), in_keys=[BC_HIDDEN], out_keys=list(dist_keys.values()))
     prob = ProbabilisticTensorDictModule(
