@@ -349,3 +349,25 @@ def test_hard_reset_keeps_guard_and_quality():
     ctx = env.base_env.sim._render_context_offscreen
     assert hasattr(ctx, "_guarded_free") and env.base_env.sim.model.vis.quality.offsamples == 0
     env.close()
+
+
+def test_action_noise_transform_reaches_the_simulator():
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_skills.envs.shifts import ActionNoise
+
+    base = RobosuiteEnv("Lift", cameras=())
+
+    def eef_moves(env):
+        base.set_seed(0)
+        td = env.reset()
+        start = base.raw_obs["robot0_eef_pos"].copy()
+        out = env.step(td.set("action", torch.zeros(7)))
+        return out["action"], float(np.linalg.norm(base.raw_obs["robot0_eef_pos"] - start))
+
+    _, still = eef_moves(base)
+    env = TransformedEnv(base, ActionNoise(0.8, seed=0))
+    action, moved = eef_moves(env)
+    env.close()
+    assert torch.equal(action, torch.zeros(7))  # the recorded action stays the policy's
+    assert moved > still + 1e-3  # the executed one was noisy
