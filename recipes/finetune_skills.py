@@ -1,6 +1,6 @@
 """Finetune a pretrained skill model on one held-out task and evaluate it in the real env after each epoch.
 
-``torchrl-skills finetune-skills --preset cpu pretrained=runs/skills/pretrain data.tasks=[Lift] eval.task=robosuite/Lift``
+``torchrl-skills finetune-skills --preset cpu pretrained=runs/skills/pretrain data.tasks=[robosuite/Lift]``
 
 Loads a pretrain-skills checkpoint (a file, or a run directory: its latest checkpoint or ``pretrained_epoch``),
 trains with ``ParameterizedSkillLoss(finetune=True)``: (k, z) are sampled from π^K / π^Z rather than q (Paper A
@@ -41,7 +41,7 @@ class FinetuneSkillsConfig:
     """pretrain-skills checkpoint file or run directory."""
     pretrained_epoch: int = 0
     """Which pretraining checkpoint (the PT of Table 1); 0 = the latest."""
-    data: DataConfig = field(default_factory=lambda: DataConfig(tasks=["Lift"], batch_size=2))
+    data: DataConfig = field(default_factory=lambda: DataConfig(tasks=["robosuite/Lift"], batch_size=2))
     """Demos of the held-out task (paper: 50 demos, batch 2)."""
     loss: SkillLossConfig = field(default_factory=lambda: SkillLossConfig(kl_k_weight=0.0, kl_z_weight=0.0))
     """Loss weights while finetuning (DEPS zeros both KL weights)."""
@@ -73,11 +73,13 @@ def smoke() -> FinetuneSkillsConfig:
 
 
 def cpu() -> FinetuneSkillsConfig:
-    """Minutes on a 2-core CPU: Lift held out, state features, 15 epochs, 8 rollouts every 5 epochs."""
+    """Minutes on a 2-core CPU (the skills-pipeline cpu settings): Lift held out, state features, 150 epochs of
+    batch 2 at lr 3e-3, 6 rollouts of <= 100 steps every 50 epochs."""
     return FinetuneSkillsConfig(
-        pretrained="runs/skills/pretrain", data=DataConfig(root="runs/skills/demos", tasks=["Lift"], batch_size=4),
-        optim=OptimConfig(epochs=15, lr=1e-3, checkpoint_every=5, grad_clip=1.0),
-        eval=EvalConfig(task="robosuite/Lift", num_rollouts=8, max_steps=120, cameras=[], object_state_dim=23, every=5),
+        pretrained="runs/skills/pretrain",
+        data=DataConfig(root="runs/skills-pipeline/demos", tasks=["robosuite/Lift"], batch_size=2),
+        optim=OptimConfig(epochs=150, lr=3e-3, checkpoint_every=50, grad_clip=1.0, num_threads=1),
+        eval=EvalConfig(task="robosuite/Lift", num_rollouts=6, max_steps=100, cameras=[], object_state_dim=23, every=50),
         log=LogConfig(run_dir="runs/skills/finetune"),
     )
 
@@ -85,7 +87,7 @@ def cpu() -> FinetuneSkillsConfig:
 def paper() -> FinetuneSkillsConfig:
     """Paper A: 20 epochs, batch 2, 20 rollouts of <= 600 steps after every epoch, two 128-px cameras."""
     return FinetuneSkillsConfig(
-        data=DataConfig(root="runs/skills/demos", tasks=["Lift"], batch_size=2, num_demos=50),
+        data=DataConfig(root="runs/skills/demos", tasks=["robosuite/Lift"], batch_size=2, num_demos=50),
         optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
         eval=EvalConfig(task="robosuite/Lift", num_rollouts=20, max_steps=600, image_size=128, every=1),
     )

@@ -98,15 +98,17 @@ def smoke() -> PretrainSkillsConfig:
 
 
 def cpu() -> PretrainSkillsConfig:
-    """Minutes on a 2-core CPU: state features (proprio + padded object state + task id), K = 6, widths 64."""
+    """Minutes on a 2-core CPU (the skills-pipeline cpu sizes): state features (proprio + padded object state +
+    task id), K = 6, widths 64, 30 epochs on the pipeline's pretraining tasks."""
     model = _model_config(
         num_skills=6, param_dim=2, image_keys=(), state_dim=9, object_state_dim=23, num_tasks=4, task_embed_dim=8,
         q_hidden=64, q_layers=1, q_head_hidden=(64,), prior_hidden=64, prior_layers=1, prior_head_hidden=(64,),
-        lstm_hidden=64, subpolicy_mlp=(128,), n_components=1,
+        lstm_hidden=64, subpolicy_mlp=(128,), n_components=1, action_min_scale=0.05,
     )
     return PretrainSkillsConfig(
-        data=DataConfig(root="runs/skills/demos", batch_size=4), model=model,
-        optim=OptimConfig(epochs=40, lr=1e-3, checkpoint_every=10, grad_clip=1.0),
+        data=DataConfig(root="runs/skills-pipeline/demos", batch_size=4,
+                        tasks=["robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk"]),
+        model=model, optim=OptimConfig(epochs=30, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
         log=LogConfig(run_dir="runs/skills/pretrain"),
     )
 

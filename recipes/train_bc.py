@@ -1,8 +1,8 @@
 """Paper A's BC baselines: multitask BC pretraining, finetuning on a held-out task, and BC without pretraining.
 
-``torchrl-skills train-bc --preset cpu stage=pretrain data.tasks=[Stack,PickPlaceCan,PickPlaceMilk]``
-``torchrl-skills train-bc --preset cpu stage=finetune init_from=runs/bc/pretrain data.tasks=[Lift]``
-``torchrl-skills train-bc --preset cpu stage=finetune init_from= method=bc_untrained data.tasks=[Lift]``
+``torchrl-skills train-bc --preset cpu stage=pretrain``
+``torchrl-skills train-bc --preset cpu stage=finetune init_from=runs/bc/pretrain data.tasks=[robosuite/Lift] optim.epochs=150 optim.lr=3e-3 data.batch_size=2``
+``torchrl-skills train-bc --preset cpu stage=finetune data.tasks=[robosuite/Lift] ...`` (no init_from: "BC (untrained)")
 
 The policy is the skill model's encoder on the *full* observation (+ task) → LSTM → GMM + gripper head
 (:func:`~torchrl_skills.modules.bc.make_bc_model`), trained with the masked sequence NLL
@@ -73,7 +73,7 @@ class TrainBCConfig:
 
 def _cpu_model() -> BCModelConfig:
     return BCModelConfig(image_keys=(), state_dim=9, object_state_dim=23, num_tasks=4, task_embed_dim=8,
-                         lstm_hidden=64, head_hidden=(128,), n_components=1)
+                         lstm_hidden=64, head_hidden=(128,), n_components=1, min_scale=0.05)
 
 
 def smoke() -> TrainBCConfig:
@@ -89,11 +89,14 @@ def smoke() -> TrainBCConfig:
 
 
 def cpu() -> TrainBCConfig:
-    """Minutes on a 2-core CPU: the same state features and widths as the skills cpu preset."""
+    """Minutes on a 2-core CPU: the skills-pipeline cpu sizes (pretraining: 30 epochs at lr 2e-3 on the pipeline's
+    pretraining tasks; with stage=finetune use optim.epochs=150 optim.lr=3e-3 data.batch_size=2)."""
     return TrainBCConfig(
-        data=DataConfig(root="runs/skills/demos", batch_size=4), model=_cpu_model(),
-        optim=OptimConfig(epochs=40, lr=1e-3, checkpoint_every=10, grad_clip=1.0),
-        eval=EvalConfig(task="robosuite/Lift", num_rollouts=8, max_steps=120, cameras=[], object_state_dim=23, every=5),
+        data=DataConfig(root="runs/skills-pipeline/demos", batch_size=4,
+                        tasks=["robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk"]),
+        model=_cpu_model(),
+        optim=OptimConfig(epochs=30, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
+        eval=EvalConfig(task="robosuite/Lift", num_rollouts=6, max_steps=100, cameras=[], object_state_dim=23, every=50),
         log=LogConfig(run_dir="runs/bc/pretrain"),
     )
 
