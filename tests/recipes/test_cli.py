@@ -16,3 +16,8 @@ def test_cli_rejects_unknown_job(capsys):
 
 def test_list_runs(capsys):
     assert cli.main(["list"]) == 0
+
+
+def test_overrides_may_follow_options(capsys):
+    assert cli.main(["env-tour", "--preset", "smoke", "--show", "log.backend=none"]) == 0
+    assert '"backend": "none"' in capsys.readouterr().out
