@@ -109,14 +109,14 @@ class BCConfig:
     demo_counts: list = field(default_factory=lambda: [5, 10, 25, 50, 100])
     #: policy MLP hidden sizes (Paper B: 4 x 2048)
     hidden: list = field(default_factory=lambda: [2048] * 4)
-    #: gradient steps per policy
+    #: head-only steps (frozen, state, and LP-FT's linear probe)
     steps: int = 5000
     #: steps per batch when only the head trains (Paper B: 8 x the episode length)
     batch_size: int = 800
+    #: steps that train the encoder too (LP-FT's finetune phase, finetune; random_cnn runs LP-FT's schedule)
+    finetune_steps: int = 5000
     #: steps per batch when the encoder trains too (images through the encoder)
     finetune_batch_size: int = 256
-    #: LP-FT: share of the steps spent linear probing
-    lp_fraction: float = 0.5
     #: Adam rate for head-only training (frozen, state, LP phase; Paper B: 1e-3)
     lr_probe: float = 1e-3
     #: Adam rate when the encoder trains (finetune, random CNN, FT phase; Paper B: 1e-4)
@@ -137,10 +137,9 @@ class BCConfig:
             raise ValueError(f"bc.demo_counts must be positive ints, got {self.demo_counts!r}")
         if not 1 <= self.keep_seeds <= self.num_seeds:
             raise ValueError(f"bc.keep_seeds must be in [1, num_seeds={self.num_seeds}], got {self.keep_seeds}")
-        if not 0 < self.lp_fraction < 1:
-            raise ValueError(f"bc.lp_fraction must be in (0, 1), got {self.lp_fraction}")
-        if self.steps < 1 or self.num_checkpoints < 1:
-            raise ValueError(f"bc.steps and bc.num_checkpoints must be >= 1, got {self.steps}, {self.num_checkpoints}")
+        if self.steps < 1 or self.finetune_steps < 1 or self.num_checkpoints < 1:
+            raise ValueError(f"bc.steps, bc.finetune_steps and bc.num_checkpoints must be >= 1, got "
+                             f"{self.steps}, {self.finetune_steps}, {self.num_checkpoints}")
 
 
 @dataclass
@@ -200,7 +199,7 @@ def smoke() -> StudyShiftConfig:
         data=DataConfig(root="runs/data/shift-smoke", num_videos=2, val_demos=1, image_size=32, horizon=12,
                         success_only_demos=False),
         pretrain=PretrainConfig(objectives=["vae"], model="smoke", steps=2, batch_frames=8),
-        bc=BCConfig(demo_counts=[2], hidden=[32, 32], steps=4, batch_size=16, finetune_batch_size=8,
+        bc=BCConfig(demo_counts=[2], hidden=[32, 32], steps=3, batch_size=16, finetune_steps=2, finetune_batch_size=8,
                     num_checkpoints=2, num_seeds=2, keep_seeds=1),
         eval=EvalConfig(episodes=1, max_steps=12),
     )
@@ -212,8 +211,8 @@ def cpu() -> StudyShiftConfig:
         shift="camera", logger="csv", run_dir="runs/study-shift-cpu",
         data=DataConfig(root="runs/data/shift-cpu", num_videos=20, val_demos=5, image_size=64),
         pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=300, batch_frames=32),
-        bc=BCConfig(demo_counts=[25], hidden=[256] * 4, steps=300, batch_size=256, finetune_batch_size=32,
-                    num_checkpoints=3, num_seeds=3, keep_seeds=2),
+        bc=BCConfig(demo_counts=[25], hidden=[256] * 4, steps=1000, batch_size=128, finetune_steps=200,
+                    finetune_batch_size=32, num_checkpoints=3, num_seeds=3, keep_seeds=2),
         eval=EvalConfig(episodes=5),
     )
 
@@ -328,7 +327,7 @@ def _run(cfg: StudyShiftConfig) -> dict:
     max_steps = cfg.eval.max_steps or spec.target.horizon
     eval_env = make_collection_env(spec.target, seed=cfg.eval.seed)
     bc = study.BCSettings(hidden=tuple(cfg.bc.hidden), steps=cfg.bc.steps, batch_size=cfg.bc.batch_size,
-                          finetune_batch_size=cfg.bc.finetune_batch_size, lp_fraction=cfg.bc.lp_fraction,
+                          finetune_steps=cfg.bc.finetune_steps, finetune_batch_size=cfg.bc.finetune_batch_size,
                           lr_probe=cfg.bc.lr_probe, lr_finetune=cfg.bc.lr_finetune, num_checkpoints=cfg.bc.num_checkpoints)
     ctx = study.StudyContext(demos=demo_steps, val=val, encoders=encoders, make_random_encoder=random_encoder,
                              eval_env=eval_env, bc=bc, num_seeds=cfg.bc.num_seeds, keep_seeds=cfg.bc.keep_seeds,

@@ -62,11 +62,13 @@ def test_bc_modes_touch_the_right_parameters(mode):
     torch.manual_seed(0)
     enc = None if mode == "state" else FitVidEncoder(image_size=16, **SMOKE)
     before = None if enc is None else enc.fc_loc.weight.clone()
-    out = study.train_bc_policy(mode, _steps(24, 0), _steps(8, 1), encoder=enc, hidden=(16,), steps=6, batch_size=8,
-                                finetune_batch_size=4, num_checkpoints=2, seed=0)
+    out = study.train_bc_policy(mode, _steps(24, 0), _steps(8, 1), encoder=enc, hidden=(16,), steps=3, batch_size=8,
+                                finetune_steps=3, finetune_batch_size=4, num_checkpoints=2, seed=0)
     assert math.isfinite(out["val_mse"]) and out["best_step"] is not None
     if mode == "lpft":
         assert out["best_step"] > 3, "LP-FT checkpoints are taken in the finetuning phase"
+    if mode in ("frozen", "state"):
+        assert out["best_step"] <= 3, "head-only modes run the head phase only"
     if enc is not None:
         torch.testing.assert_close(enc.fc_loc.weight, before)  # the caller's encoder is never changed
         trained = not torch.equal(out["encoder"].fc_loc.weight, before)
@@ -79,10 +81,10 @@ def test_bc_modes_touch_the_right_parameters(mode):
 def test_bc_errors():
     with pytest.raises(ValueError, match="unknown BC mode"):
         study.train_bc_policy("linear", _steps(4, 0), _steps(4, 1), encoder=None, hidden=(8,), steps=1,
-                              batch_size=2, finetune_batch_size=2)
+                              batch_size=2, finetune_steps=1, finetune_batch_size=2)
     with pytest.raises(ValueError, match="encoder=None exactly"):
         study.train_bc_policy("frozen", _steps(4, 0), _steps(4, 1), encoder=None, hidden=(8,), steps=1,
-                              batch_size=2, finetune_batch_size=2)
+                              batch_size=2, finetune_steps=1, finetune_batch_size=2)
 
 
 def test_aggregate_csv_and_plot(tmp_path):

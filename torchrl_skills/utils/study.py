@@ -546,8 +546,8 @@ def train_bc_policy(
     hidden: Sequence[int],
     steps: int,
     batch_size: int,
+    finetune_steps: int,
     finetune_batch_size: int,
-    lp_fraction: float = 0.5,
     lr_probe: float = 1e-3,
     lr_finetune: float = 1e-4,
     num_checkpoints: int = 4,
@@ -559,13 +559,20 @@ def train_bc_policy(
 ) -> dict:
     """Train one BC policy ``a = π([q(I), s])`` (Gaussian MLP head) in one adaptation mode; keep its best checkpoint.
 
-    Modes (see :mod:`torchrl_skills.adaptation.lpft`): ``"frozen"`` (head only, on latents computed once),
-    ``"lpft"`` (the head for ``lp_fraction`` of the steps on frozen latents, then everything), ``"finetune"``
-    (everything from the start), ``"state"`` (head only, on ``[object_state; state]``) and ``"random"`` (everything,
-    from the randomly initialised ``encoder`` passed in). Encoders are copied, never changed in place.
+    Schedules (see :mod:`torchrl_skills.adaptation.lpft`; "head phase" = ``steps`` steps of the head alone at
+    ``lr_probe`` on latents computed once by the frozen encoder, batches of ``batch_size``; "finetune phase" =
+    ``finetune_steps`` steps of head and encoder at ``lr_finetune``, images through the encoder, batches of
+    ``finetune_batch_size``):
 
-    The held-out action MSE on ``val`` is measured at ``num_checkpoints`` evenly spaced steps (for LP-FT, in
-    its finetuning phase only) and the checkpoint with the lowest one is kept (Paper B A.2).
+    * ``"frozen"``: head phase; ``"state"``: head phase on ``[object_state; state]`` (no encoder);
+    * ``"lpft"``: head phase (the linear probe), then the finetune phase;
+    * ``"finetune"``: the finetune phase alone;
+    * ``"random"``: ``"lpft"``'s schedule from the randomly initialised ``encoder`` passed in (the random-CNN
+      reference gets the same optimisation budget as the pretrained LP-FT cells, so only pretraining differs).
+
+    Encoders are copied, never changed in place. The held-out action MSE on ``val`` is measured at
+    ``num_checkpoints`` evenly spaced steps of the last phase and the checkpoint with the lowest one is kept
+    (Paper B A.2).
 
     Args:
         mode: one of ``"frozen"``, ``"lpft"``, ``"finetune"``, ``"state"``, ``"random"``.
@@ -575,18 +582,19 @@ def train_bc_policy(
     Keyword Args:
         encoder: the (pretrained or random) encoder; ``None`` for ``"state"``.
         hidden: the head's hidden sizes (Paper B: 4 × 2048).
-        steps: gradient steps in total.
-        batch_size: steps per batch when only the head trains (Paper B: 8 × the episode length).
-        finetune_batch_size: steps per batch when the encoder trains (images through the encoder).
-        lp_fraction: LP-FT's share of linear-probe steps.
+        steps: head-phase steps.
+        batch_size: head-phase batch (Paper B: 8 × the episode length).
+        finetune_steps: finetune-phase steps.
+        finetune_batch_size: finetune-phase batch.
         lr_probe, lr_finetune: Adam rates (Paper B: 1e-3 head-only / state, 1e-4 finetuning).
         num_checkpoints: checkpoints compared by held-out MSE.
         seed: seeds the init and the batches.
         image_key, state_key, object_state_key, action_key: entry names (defaults from :mod:`torchrl_skills.keys`).
 
     Returns:
-        ``{"head", "encoder", "val_mse", "best_step", "train_loss", "mode", "seed"}``: the best checkpoint's head and
-        encoder (copies; ``encoder`` is ``None`` for ``"state"``), its held-out MSE and the step it was taken at.
+        ``{"head", "encoder", "val_mse", "best_step", "train_loss", "mode", "seed", "in_keys"}``: the best
+        checkpoint's head and encoder (copies; ``encoder`` is ``None`` for ``"state"``), its held-out MSE and the
+        step it was taken at.
     """
     import copy
 
@@ -605,8 +613,10 @@ def train_bc_policy(
         raise ValueError(f"unknown BC mode {mode!r}; valid: frozen, lpft, finetune, state, random")
     if (mode == "state") != (encoder is None):
         raise ValueError(f"mode {mode!r}: pass encoder=None exactly for mode='state'")
-    if steps < 1 or not 0 < lp_fraction < 1:
-        raise ValueError(f"need steps >= 1 and 0 < lp_fraction < 1, got steps={steps}, lp_fraction={lp_fraction}")
+    head_steps = 0 if mode == "finetune" else int(steps)
+    ft_steps = int(finetune_steps) if mode in ("lpft", "finetune", "random") else 0
+    if head_steps + ft_steps < 1 or steps < 0 or finetune_steps < 0:
+        raise ValueError(f"mode {mode!r} needs steps >= 1 (head) / finetune_steps >= 1; got {steps}, {finetune_steps}")
     seed_everything(seed)
     gen = torch.Generator().manual_seed(seed)
     enc = copy.deepcopy(encoder) if encoder is not None else None
@@ -617,41 +627,43 @@ def train_bc_policy(
     else:
         in_dim = int(enc.latent_dim + train[state_key].shape[-1])
     head = GaussianMLP(in_dim, action_dim, num_cells=tuple(hidden))
-    lp_steps = int(round(steps * lp_fraction)) if mode == "lpft" else 0
-    sched = make_optimizer(mode, enc, head, lp_epochs=1 if mode == "lpft" else None, lr_probe=lr_probe,
+    two_phase = mode in ("lpft", "random") and head_steps > 0 and ft_steps > 0
+    if mode in ("lpft", "random"):
+        sched_mode = "lpft" if two_phase else ("frozen" if ft_steps == 0 else "finetune")
+    else:
+        sched_mode = mode
+    sched = make_optimizer(sched_mode, enc, head, lp_epochs=1 if sched_mode == "lpft" else None, lr_probe=lr_probe,
                            lr_finetune=lr_finetune)
-    head_actor = make_gaussian_policy(head, obs_keys=in_keys)
-    head_loss = GaussianBCLoss(head_actor)
+    head_loss = GaussianBCLoss(make_gaussian_policy(head, obs_keys=in_keys))
     full_loss = GaussianBCLoss(make_gaussian_policy(head, encoder=enc, obs_keys=in_keys, image_key=image_key)) \
-        if mode in ("lpft", "finetune", "random") else None
-    # latents of the (still frozen) encoder, computed once
-    if mode in ("frozen", "lpft"):
+        if ft_steps else None
+    if mode != "state" and head_steps:  # latents of the (still frozen) encoder, computed once
         train_lat = encode_frames(enc, train[image_key])
         val_lat = encode_frames(enc, val[image_key])
     n = train.batch_size[0]
+    total = head_steps + ft_steps
 
-    def val_error() -> float:
+    def val_error(finetuning: bool) -> float:
         if mode == "state":
             inputs = [val[object_state_key], val[state_key]]
-        elif sched.encoder_trainable or mode in ("finetune", "random"):
+        elif finetuning:
             inputs = [encode_frames(enc, val[image_key]), val[state_key]]
         else:
             inputs = [val_lat, val[state_key]]
         return _val_mse(head, inputs, val[action_key])
 
-    ft_start = lp_steps if mode == "lpft" else 0
-    span = steps - ft_start
-    check_at = sorted({ft_start + max(1, round(span * (i + 1) / num_checkpoints)) for i in range(num_checkpoints)})
+    last_start = head_steps if ft_steps else 0
+    span = total - last_start
+    check_at = sorted({last_start + max(1, round(span * (i + 1) / num_checkpoints)) for i in range(num_checkpoints)})
     best = {"val_mse": math.inf, "best_step": None, "head": None, "encoder": None}
     losses = []
     head.train()
-    for step in range(1, steps + 1):
-        encoder_on = mode in ("finetune", "random") or (mode == "lpft" and sched.encoder_trainable)
-        idx = torch.randint(n, (finetune_batch_size if encoder_on else batch_size,), generator=gen)
+    for step in range(1, total + 1):
+        finetuning = step > head_steps
+        idx = torch.randint(n, (finetune_batch_size if finetuning else batch_size,), generator=gen)
         if mode == "state":
-            batch = train[idx].select(object_state_key, state_key, action_key)
-            out = head_loss(batch)
-        elif encoder_on:
+            out = head_loss(train[idx].select(object_state_key, state_key, action_key))
+        elif finetuning:
             out = full_loss(train[idx].select(image_key, state_key, action_key))
         else:
             batch = train[idx].select(state_key, action_key)
@@ -661,10 +673,10 @@ def train_bc_policy(
         out["loss_bc"].backward()
         sched.optimizer.step()
         losses.append(float(out["loss_bc"].detach()))
-        if mode == "lpft" and step == lp_steps:
-            sched.step_epoch()  # LP -> FT
+        if two_phase and step == head_steps:
+            sched.step_epoch()  # linear probe done: finetune everything
         if step in check_at:
-            err = val_error()
+            err = val_error(finetuning)
             if err < best["val_mse"]:
                 best = {"val_mse": err, "best_step": step, "head": copy.deepcopy(head.state_dict()),
                         "encoder": copy.deepcopy(enc.state_dict()) if enc is not None else None}
@@ -719,10 +731,10 @@ class BCSettings:
     """BC hyperparameters shared by every cell (see :func:`train_bc_policy`)."""
 
     hidden: tuple = (256, 256, 256, 256)
-    steps: int = 500
-    batch_size: int = 256
+    steps: int = 1000
+    batch_size: int = 128
+    finetune_steps: int = 200
     finetune_batch_size: int = 32
-    lp_fraction: float = 0.5
     lr_probe: float = 1e-3
     lr_finetune: float = 1e-4
     num_checkpoints: int = 4
@@ -800,6 +812,8 @@ def run_study_cell(cell: Cell, ctx: StudyContext) -> dict:
     eval_s = time.perf_counter() - t1
     successes = [e["success_rate"] for e in evals]
     mean, se = mean_stderr(successes)
+    episodes = [s for e in evals for s in e["successes"]]
+    p = sum(episodes) / len(episodes)
     return {
         "policy_mode": mode,
         "val_mse": mse,
@@ -811,6 +825,8 @@ def run_study_cell(cell: Cell, ctx: StudyContext) -> dict:
         "kept_mean_length": [e["mean_length"] for e in evals],
         "success_mean": mean,
         "success_se": 0.0 if math.isnan(se) else se,
+        "episode_se": math.sqrt(p * (1 - p) / len(episodes)),
+        "num_episodes": len(episodes),
         "num_train_steps": int(train.batch_size[0]),
         "train_s": train_s,
         "eval_s": eval_s,
