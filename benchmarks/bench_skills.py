@@ -6,11 +6,14 @@
    encoder costs the same in both and is timed separately), so the ratio isolates the recurrent part.
 2. Training throughput of ParameterizedSkillLoss (forward + backward + Adam step) in episode-steps/s.
 
+Every figure is the best of ``--repeats`` timed calls, so that other jobs on a shared machine inflate it less.
+
 Sizes: "cpu" (small conv camera, widths 128) and "paper" (ResNet-18 trunk on two 128×128 cameras, widths 1024,
 Appendix C.1). On a CPU the paper size is run at a tiny batch; it is meant for a GPU.
 
 Usage:
     python benchmarks/bench_skills.py [--sizes cpu,paper] [--t 600] [--repeats 20] [--threads 2]
+        [--acting-threads 1] [--skip-training]
 """
 from __future__ import annotations
 
@@ -38,11 +41,14 @@ TRAIN_BATCH = {"cpu": (3, 100), "paper": (1, 32)}
 
 
 def _timeit(fn, repeats: int) -> float:
+    """Best-of-``repeats`` wall time of one call (robust to other jobs on a shared machine)."""
     fn()
-    t0 = time.perf_counter()
+    times = []
     for _ in range(repeats):
+        t0 = time.perf_counter()
         fn()
-    return (time.perf_counter() - t0) / repeats
+        times.append(time.perf_counter() - t0)
+    return min(times)
 
 
 @torch.no_grad()
@@ -118,17 +124,23 @@ def main() -> None:
     p.add_argument("--t", type=int, default=600)
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--train-repeats", type=int, default=3)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    p.add_argument("--acting-threads", type=int, default=1,
+                   help="torch threads for acting (batch-1 steps are latency-bound; 1 thread is fastest on a busy CPU)")
+    p.add_argument("--skip-training", action="store_true")
     args = p.parse_args()
-    torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device cpu")
+    print(f"torch {torch.__version__}, acting threads {args.acting_threads}, training threads {args.threads}, cpu")
     for size in args.sizes.split(","):
+        torch.set_num_threads(args.acting_threads)
         a = bench_acting(size, args.t, args.repeats)
         print(
             f"[{size}] acting at t={args.t}: carried state {a['carried_ms']:.2f} ms/step, "
             f"re-run over history {a['rerun_ms']:.1f} ms/step, speedup {a['speedup']:.0f}x "
             f"(image encoder, same for both: {a['encoder_ms']:.2f} ms/step)"
         )
+        if args.skip_training:
+            continue
+        torch.set_num_threads(args.threads)
         tr = bench_training(size, args.train_repeats)
         print(
             f"[{size}] training: batch {tr['batch']}, {tr['step_s']:.3f} s/step, "
