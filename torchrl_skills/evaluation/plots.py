@@ -136,8 +136,9 @@ def plot_skill_segmentation(
     cmap = plt.get_cmap("tab20" if k > 10 else "tab10")
     with_frames = frames is not None
     rows = len(seqs) * (2 if with_frames else 1)
-    ratios = ([2.2, 0.6] if with_frames else [0.6]) * len(seqs)
-    fig, axes = plt.subplots(rows, 1, figsize=(8, sum(ratios) * 1.1 + 0.3), gridspec_kw={"height_ratios": ratios}, squeeze=False)
+    ratios = ([2.2, 0.8] if with_frames else [0.8]) * len(seqs)
+    fig, axes = plt.subplots(rows, 1, figsize=(8, sum(ratios) * 1.2 + 0.6 * len(seqs)),
+                             gridspec_kw={"height_ratios": ratios}, squeeze=False)
     axes = axes[:, 0]
     from torchrl_skills.evaluation.rollout import frames_to_uint8_hwc
 
@@ -146,8 +147,9 @@ def plot_skill_segmentation(
         runs = skill_segments(seq)
         for skill, start, end in runs:
             band_ax.axvspan(start, end, color=cmap(skill % cmap.N), lw=0)
-            band_ax.text((start + end) / 2, 0.5, str(skill), ha="center", va="center", fontsize=7)
+            band_ax.text((start + end) / 2, 0.5, str(skill), ha="center", va="center", fontsize=8)
         band_ax.set_xlim(0, len(seq))
+        band_ax.set_ylim(0, 1)
         band_ax.set_yticks([])
         band_ax.set_xlabel("step", fontsize=7)
         band_ax.tick_params(labelsize=7)
