@@ -73,7 +73,7 @@ class PretrainConfig:
     """Encoder pretraining (one encoder per magnitude and objective)."""
 
     #: objectives: vae (β-VAE reconstruction), fp (forward prediction, n=5), fp_action (action-conditioned), tcn
-    objectives: list = field(default_factory=lambda: list(_OBJECTIVES))
+    objectives: list[str] = field(default_factory=lambda: list(_OBJECTIVES))
     #: FitVid size preset (torchrl_skills.modules.FITVID_PRESETS: smoke, cpu, paper)
     model: str = "paper"
     #: gradient steps
@@ -102,13 +102,13 @@ class BCConfig:
     """Downstream behaviour cloning and offline selection."""
 
     #: adaptation modes of pretrained encoders: frozen, lpft, finetune
-    modes: list = field(default_factory=lambda: ["frozen", "lpft"])
+    modes: list[str] = field(default_factory=lambda: ["frozen", "lpft"])
     #: reference policies: state (BC on ground-truth state), random_cnn (BC through a random CNN)
-    references: list = field(default_factory=lambda: list(_REFERENCES))
+    references: list[str] = field(default_factory=lambda: list(_REFERENCES))
     #: downstream demo counts (Paper B: 5, 10, 25, 50, 100)
-    demo_counts: list = field(default_factory=lambda: [5, 10, 25, 50, 100])
+    demo_counts: list[int] = field(default_factory=lambda: [5, 10, 25, 50, 100])
     #: policy MLP hidden sizes (Paper B: 4 x 2048)
-    hidden: list = field(default_factory=lambda: [2048] * 4)
+    hidden: list[int] = field(default_factory=lambda: [2048] * 4)
     #: head-only steps (frozen, state, and LP-FT's linear probe)
     steps: int = 5000
     #: steps per batch when only the head trains (Paper B: 8 x the episode length)
@@ -165,7 +165,7 @@ class StudyShiftConfig:
     #: the shift: task, camera, color, noise, morphology
     shift: str = "camera"
     #: magnitudes to run (None: all of the shift's, in order)
-    magnitudes: Optional[list] = None
+    magnitudes: Optional[list[str]] = None
     #: run directory; results go to <run_dir>/<shift>
     run_dir: str = "runs/study-shift"
     #: datasets

@@ -64,6 +64,7 @@ __all__ = [
     "make_pretraining_loss",
     "pretrain_encoder",
     "train_bc_policy",
+    "StandardizedHead",
     "UnbatchedImages",
     "make_eval_policy",
     "evaluate_policy",
@@ -537,6 +538,29 @@ def _val_mse(head: nn.Module, inputs: Sequence[torch.Tensor], action: torch.Tens
     return float((loc - action).pow(2).sum(-1).mean())
 
 
+class StandardizedHead(nn.Module):
+    """A policy head whose concatenated inputs are standardised with fixed statistics of the training demos.
+
+    ``forward(*inputs) = head((cat(inputs) - mean) / std)``; ``mean`` / ``std`` are buffers (saved, never trained).
+
+    Examples:
+        >>> from torchrl_skills.modules import GaussianMLP
+        >>> head = StandardizedHead(GaussianMLP(3, 2, num_cells=(8,)), torch.zeros(3), torch.ones(3))
+        >>> [t.shape for t in head(torch.randn(5, 1), torch.randn(5, 2))]
+        [torch.Size([5, 2]), torch.Size([5, 2])]
+    """
+
+    def __init__(self, head: nn.Module, mean: torch.Tensor, std: torch.Tensor):
+        super().__init__()
+        self.head = head
+        self.register_buffer("mean", mean.detach().clone().float())
+        self.register_buffer("std", std.detach().clone().float().clamp_min(1e-6))
+
+    def forward(self, *inputs: torch.Tensor):
+        x = torch.cat([i.to(self.mean.dtype) for i in inputs], -1) if len(inputs) > 1 else inputs[0]
+        return self.head((x - self.mean) / self.std)
+
+
 def train_bc_policy(
     mode: str,
     train: TensorDictBase,
@@ -551,6 +575,7 @@ def train_bc_policy(
     lr_probe: float = 1e-3,
     lr_finetune: float = 1e-4,
     num_checkpoints: int = 4,
+    standardize: bool = True,
     seed: int = 0,
     image_key=None,
     state_key=None,
@@ -588,6 +613,8 @@ def train_bc_policy(
         finetune_batch_size: finetune-phase batch.
         lr_probe, lr_finetune: Adam rates (Paper B: 1e-3 head-only / state, 1e-4 finetuning).
         num_checkpoints: checkpoints compared by held-out MSE.
+        standardize: standardise the head's inputs with the training demos' mean / std (of the latents of the
+            encoder as given, and of the states); without it the unscaled MetaWorld states train the oracle slowly.
         seed: seeds the init and the batches.
         image_key, state_key, object_state_key, action_key: entry names (defaults from :mod:`torchrl_skills.keys`).
 
@@ -627,6 +654,16 @@ def train_bc_policy(
     else:
         in_dim = int(enc.latent_dim + train[state_key].shape[-1])
     head = GaussianMLP(in_dim, action_dim, num_cells=tuple(hidden))
+    if mode != "state" and head_steps:  # latents of the (still frozen) encoder, computed once
+        train_lat = encode_frames(enc, train[image_key])
+        val_lat = encode_frames(enc, val[image_key])
+    if standardize:
+        if mode == "state":
+            x = torch.cat([train[object_state_key], train[state_key]], -1)
+        else:
+            lat = train_lat if head_steps else encode_frames(enc, train[image_key])
+            x = torch.cat([lat, train[state_key].to(lat.dtype)], -1)
+        head = StandardizedHead(head, x.mean(0), x.std(0))
     two_phase = mode in ("lpft", "random") and head_steps > 0 and ft_steps > 0
     if mode in ("lpft", "random"):
         sched_mode = "lpft" if two_phase else ("frozen" if ft_steps == 0 else "finetune")
@@ -637,9 +674,6 @@ def train_bc_policy(
     head_loss = GaussianBCLoss(make_gaussian_policy(head, obs_keys=in_keys))
     full_loss = GaussianBCLoss(make_gaussian_policy(head, encoder=enc, obs_keys=in_keys, image_key=image_key)) \
         if ft_steps else None
-    if mode != "state" and head_steps:  # latents of the (still frozen) encoder, computed once
-        train_lat = encode_frames(enc, train[image_key])
-        val_lat = encode_frames(enc, val[image_key])
     n = train.batch_size[0]
     total = head_steps + ft_steps
 
