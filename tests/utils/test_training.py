@@ -81,3 +81,17 @@ def test_pad_observation_in_env():
     assert env.observation_spec[keys.STATE].shape == (6,)
     with pytest.raises(ValueError, match="more than size=2"):
         TransformedEnv(ToyVLAEnv(action_dim=2, state_dim=4), PadObservation(keys.STATE, 2)).reset()
+
+
+def test_open_demos_filters_tasks_and_counts(tmp_path):
+    from torchrl_skills.testing.data import make_dataset
+    from torchrl_skills.utils.training import DataConfig, open_demos
+
+    make_dataset(tmp_path / "d", 9, num_tasks=3)
+    ds = open_demos(DataConfig(root=str(tmp_path / "d"), tasks=["task_0", "task_2"], num_demos=2))
+    assert ds.episode_ids == [0, 2, 3, 5] and ds.episode_task_ids == [0, 2, 0, 2]
+    assert open_demos(DataConfig(root=str(tmp_path / "d"))).num_episodes == 9
+    with pytest.raises(FileNotFoundError, match="collect-demos"):
+        open_demos(DataConfig(root=str(tmp_path / "missing")))
+    with pytest.raises(KeyError, match="no task 'task_9'"):
+        open_demos(DataConfig(root=str(tmp_path / "d"), tasks=["task_9"]))

@@ -306,25 +306,13 @@ def open_demos(cfg: DataConfig, *, tasks: list[str] | None = None):
     if tasks:
         ds = ds.filter(tasks=tasks)
     if cfg.num_demos:
-        if tasks:
-            from torchrl_skills.data import DemoDataset as _DD  # noqa: F401
-
-            subsets = [ds.first_n(cfg.num_demos, task=t) for t in tasks]
-            keep = sorted(i for s in subsets for i in s.episode_ids)
-            ds = ds.filter(tasks=tasks)
-            ds = _keep_episodes(ds, keep)
-        else:
-            ds = ds.first_n(cfg.num_demos)
+        ds = ds.first_n(cfg.num_demos)  # the first N of each task left in the subset
     if ds.num_episodes == 0:
-        raise ValueError(f"{root}: no episodes left for tasks={tasks or 'all'} (tasks here: {[t['name'] for t in ds.metadata['tasks']]})")
+        raise ValueError(
+            f"{root}: no episodes left for tasks={tasks or 'all'} "
+            f"(tasks here: {[t['name'] for t in ds.metadata['tasks']]})"
+        )
     return ds
-
-
-def _keep_episodes(ds, episode_ids):
-    """The subset of ``ds`` with the given episode ids (first_n per task, unioned)."""
-    ids = torch.as_tensor(ds.episode_ids)
-    keep = torch.isin(ids, torch.as_tensor(list(episode_ids), dtype=ids.dtype))
-    return ds._subset(keep)
 
 
 def epoch_batches(loader) -> Callable[[int], Iterable[TensorDictBase]]:
