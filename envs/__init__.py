@@ -19,6 +19,8 @@ from torchrl_skills.envs.metaworld import (  # noqa: E402
     metaworld_env_names,
     metaworld_task_specs,
 )
+from torchrl_skills.envs.collect import collect_dataset, collect_episodes, rollout_episode  # noqa: E402
+from torchrl_skills.envs.experts import ExpertVariation, make_expert, supported_tasks  # noqa: E402
 
 __all__ = [
     "RobosuiteEnv",
@@ -43,4 +45,10 @@ __all__ = [
     "metaworld_camera_keys",
     "metaworld_env_names",
     "metaworld_task_specs",
+    "make_expert",
+    "supported_tasks",
+    "ExpertVariation",
+    "collect_episodes",
+    "collect_dataset",
+    "rollout_episode",
 ]

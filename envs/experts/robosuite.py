@@ -36,8 +36,8 @@ __all__ = ["RobosuiteExpert", "PickPlacePlan", "ROBOSUITE_TASKS"]
 log = logging.getLogger(__name__)
 
 # phases of the state machine
-REACH, DESCEND, GRASP, LIFT, CARRY, LOWER, RELEASE, RETREAT, HOLD = range(9)
-PHASE_NAMES = ("reach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "hold")
+REACH, DESCEND, GRASP, LIFT, CARRY, LOWER, RELEASE, RETREAT, HOLD, TIP = range(10)
+PHASE_NAMES = ("reach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "hold", "tip")
 
 
 def _quat2mat(q: np.ndarray) -> np.ndarray:
@@ -87,6 +87,9 @@ class PickPlacePlan:
         place_yaw_period: if set (radians), the object is turned while carrying so that its yaw
             becomes a multiple of this (a square nut on a square peg: pi / 2).
         release_clearance: the eef must be this far (m) above the object after releasing.
+        tip_toward: ``fn(base_env, raw_obs) -> xy``: after releasing, push the object over with a finger,
+            along the finger axis, towards this point (a tall box that must end up lying down).
+        tip_distance: how far (m) the finger pushes when tipping.
     """
 
     obj: str
@@ -96,6 +99,8 @@ class PickPlacePlan:
     carry_z: Callable | None = None
     place_yaw_period: float | None = None
     release_clearance: float = 0.12
+    tip_toward: Callable | None = None
+    tip_distance: float = 0.10
 
 
 # -------------------------------------------------------------------- tasks
@@ -111,6 +116,14 @@ def _half_height(env, obj_name: str) -> float:
             gid = model.geom_name2id(obj.contact_geoms[0])
             return float(model.geom_aabb[gid][5])
     return 0.02
+
+
+def _horizontal_radius(env, obj_name: str) -> float:
+    """Half the diagonal of an object's horizontal footprint (its reach whatever its yaw)."""
+    model = env.sim.model
+    obj = next(o for o in env.objects if o.name == obj_name)
+    half = np.sort(np.asarray(model.geom_aabb[model.geom_name2id(obj.contact_geoms[0])][3:], dtype=np.float64))
+    return float(np.hypot(half[0], half[1]))
 
 
 def _thin_axes(env, obj_name: str, both_if_square: float = 0.1) -> tuple:
@@ -132,25 +145,36 @@ def _thin_axes(env, obj_name: str, both_if_square: float = 0.1) -> tuple:
     return tuple(axes)
 
 
-def _pickplace_goal(env, raw):
-    """The point of the object's target bin quadrant nearest the robot, 4.5 cm inside its walls.
-
-    The quadrant is the one ``PickPlace.not_in_bin`` checks; its centre (``target_bin_placements``)
-    is at the edge of the Panda's workspace at carry height, its near corner is not.
-    """
+def _bin_quadrant(env) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) xy corners of the object's target bin quadrant, as ``PickPlace.not_in_bin`` checks it."""
     i = env.object_id
     x_low, y_low = float(env.bin2_pos[0]), float(env.bin2_pos[1])
     if i in (0, 2):
         x_low -= env.bin_size[0] / 2
     if i < 2:
         y_low -= env.bin_size[1] / 2
-    x_high, y_high = x_low + env.bin_size[0] / 2, y_low + env.bin_size[1] / 2
-    margin = 0.045
+    return np.array([x_low, y_low]), np.array([x_low + env.bin_size[0] / 2, y_low + env.bin_size[1] / 2])
+
+
+def _pickplace_goal(env, raw):
+    """The point of the object's target bin quadrant nearest the robot, clear of its walls.
+
+    It is ``max(4.5 cm, object horizontal radius + 1.5 cm)`` inside the walls, so a wide box does not
+    land on a wall.
+    The quadrant's centre (``target_bin_placements``) is at the edge of the Panda's workspace at
+    carry height; its near corner is not.
+    """
+    low, high = _bin_quadrant(env)
+    margin = max(0.045, _horizontal_radius(env, env.objects[env.object_id].name) + 0.015)
     base = np.asarray(env.robots[0].base_pos, dtype=np.float64)
-    x = float(np.clip(base[0], x_low + margin, x_high - margin))
-    y = float(np.clip(base[1], y_low + margin, y_high - margin))
-    z = float(env.bin2_pos[2]) + _half_height(env, env.objects[i].name) + 0.04
-    return np.array([x, y, z])
+    xy = np.clip(base[:2], low + margin, high - margin)
+    z = float(env.bin2_pos[2]) + _half_height(env, env.objects[env.object_id].name) + 0.04
+    return np.array([xy[0], xy[1], z])
+
+
+def _quadrant_centre(env, raw):
+    low, high = _bin_quadrant(env)
+    return (low + high) / 2
 
 
 def _pickplace_carry(env, raw):
@@ -192,12 +216,13 @@ def _plan_stack(env) -> PickPlacePlan:
     return PickPlacePlan("cubeA", goal=_stack_goal, carry_z=_stack_carry, release_clearance=0.08)
 
 
-def _plan_pickplace(obj: str):
+def _plan_pickplace(obj: str, tip: bool = False):
     def plan(env) -> PickPlacePlan:
-        # tall objects (Cereal, Milk) are held 4.5 cm below their top, so the palm clears it
-        z = max(0.0, _half_height(env, obj) - 0.045)
+        # tall objects (Cereal, Milk) are held 3 cm below their top (the fingers reach no deeper)
+        z = max(0.0, _half_height(env, obj) - 0.03)
         return PickPlacePlan(
-            obj, grasp_point=(0.0, 0.0, z), grasp_axes=_thin_axes(env, obj), goal=_pickplace_goal, carry_z=_pickplace_carry
+            obj, grasp_point=(0.0, 0.0, z), grasp_axes=_thin_axes(env, obj), goal=_pickplace_goal, carry_z=_pickplace_carry,
+            tip_toward=_quadrant_centre if tip else None,
         )
 
     return plan
@@ -222,7 +247,9 @@ ROBOSUITE_TASKS: dict[str, Callable[[object], PickPlacePlan]] = {
     "PickPlaceCan": _plan_pickplace("Can"),
     "PickPlaceMilk": _plan_pickplace("Milk"),
     "PickPlaceBread": _plan_pickplace("Bread"),
-    "PickPlaceCereal": _plan_pickplace("Cereal"),
+    # an upright cereal box (15 cm tall) has its centre at the bin's 0.1 m success height limit:
+    # it is pushed over after being released
+    "PickPlaceCereal": _plan_pickplace("Cereal", tip=True),
     "NutAssemblySquare": _plan_nut("SquareNut", 0.054, 0, np.pi / 2),
     "NutAssemblyRound": _plan_nut("RoundNut", 0.06, 1, None),
 }
@@ -280,6 +307,7 @@ class RobosuiteExpert(ScriptedPolicy):
 
     def _reset_machine(self) -> None:
         self.plan = ROBOSUITE_TASKS[self.task](self.sim_env)
+        self._obj_half_height = _half_height(self.sim_env, self.plan.obj)
         self.phase = REACH
         self.phase_steps = 0
         self.pause_left = 0
@@ -415,6 +443,22 @@ class RobosuiteExpert(ScriptedPolicy):
             rot_act, _ = self._orientation_action(rot_eef, fingers)
             free_motion = False
             if self.phase_steps >= max(6, v.grasp_steps // 2):
+                if plan.tip_toward is not None:
+                    toward = np.asarray(plan.tip_toward(env, raw), dtype=np.float64)
+                    sign = 1.0 if float(fingers[:2] @ (toward - obj[:2])) >= 0 else -1.0
+                    self._anchor = eef + sign * plan.tip_distance * fingers
+                    self._goto(TIP)
+                else:
+                    self._anchor = np.array([eef[0], eef[1], obj[2] + plan.release_clearance + 0.02])
+                    self._goto(RETREAT)
+        elif self.phase == TIP:
+            # push with the (open) fingers 2.5 cm below the object's top, along the finger axis
+            self.grip = -1.0
+            top = obj[2] + self._obj_half_height
+            target = np.array([self._anchor[0], self._anchor[1], min(eef[2], top - 0.025)])
+            rot_act, _ = self._orientation_action(rot_eef, fingers)
+            free_motion = False
+            if np.linalg.norm(target - eef) < self.reach_tol or self.phase_steps > 40:
                 self._anchor = np.array([eef[0], eef[1], obj[2] + plan.release_clearance + 0.02])
                 self._goto(RETREAT)
         elif self.phase == RETREAT:
