@@ -251,7 +251,9 @@ ROBOSUITE_TASKS: dict[str, Callable[[object], PickPlacePlan]] = {
     # it is pushed over after being released
     "PickPlaceCereal": _plan_pickplace("Cereal", tip=True),
     "NutAssemblySquare": _plan_nut("SquareNut", 0.054, 0, np.pi / 2),
-    "NutAssemblyRound": _plan_nut("RoundNut", 0.06, 1, None),
+    # the round nut fits whatever its yaw; it is turned like the square one to keep its handle (and the
+    # gripper) on the robot side of the peg
+    "NutAssemblyRound": _plan_nut("RoundNut", 0.06, 1, np.pi / 2),
 }
 
 
@@ -314,6 +316,7 @@ class RobosuiteExpert(ScriptedPolicy):
         self.grip = -1.0
         self._anchor = None  # fixed eef target of the release/retreat/hold phases
         self._yaw_goal = None  # finger axis held while carrying
+        self._place_yaw = None  # object yaw to reach while carrying (nuts)
         self._grasp_rel = None  # object - eef right after grasping
         self._wobble = np.zeros(3)
         self._last_obj_z = None
@@ -326,6 +329,8 @@ class RobosuiteExpert(ScriptedPolicy):
         self.phase = phase
         self.phase_steps = 0
         self._stall = 0
+        if phase == REACH:
+            self._place_yaw = None
         self._last_obj_z = None
         if v.pause_prob > 0 and v.pause_steps[1] > 0 and self._rng.random() < v.pause_prob:
             self.pause_left = int(self._rng.integers(v.pause_steps[0], v.pause_steps[1] + 1))
@@ -491,7 +496,22 @@ class RobosuiteExpert(ScriptedPolicy):
         if period is None or self.phase == LIFT:
             return fingers
         yaw = np.arctan2(rot_obj[1, 0], rot_obj[0, 0])
-        delta = (np.round(yaw / period) * period) - yaw
+        if self._place_yaw is not None:
+            delta = self._place_yaw - yaw
+            c, s = np.cos(delta), np.sin(delta)
+            return np.array([c * fingers[0] - s * fingers[1], s * fingers[0] + c * fingers[1], 0.0])
+        # chosen once per carry: of the two nearest allowed yaws, the one that turns the grasp point (the handle) towards the
+        # robot, so the gripper stays inside the arm's workspace over the peg
+        cands = [np.floor(yaw / period) * period, np.ceil(yaw / period) * period]
+        grasp_dir = np.asarray(self.plan.grasp_point[:2], dtype=np.float64)
+        base = np.asarray(self.sim_env.robots[0].base_pos, dtype=np.float64)[:2]
+
+        def reach(c):
+            cs, sn = np.cos(c), np.sin(c)
+            return float(np.array([cs * grasp_dir[0] - sn * grasp_dir[1], sn * grasp_dir[0] + cs * grasp_dir[1]]) @ (-base))
+
+        self._place_yaw = float(min(cands, key=reach))
+        delta = self._place_yaw - yaw
         c, s = np.cos(delta), np.sin(delta)
         return np.array([c * fingers[0] - s * fingers[1], s * fingers[0] + c * fingers[1], 0.0])
 
