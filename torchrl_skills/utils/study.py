@@ -383,12 +383,13 @@ def load_steps(dataset, entries: Sequence) -> TensorDictBase:
 @torch.no_grad()
 def encode_frames(encoder: nn.Module, images: torch.Tensor, *, batch_size: int = 256) -> torch.Tensor:
     """The encoder's latents of ``images`` ``[N, C, H, W]`` (eval mode, in chunks), float32 ``[N, D]``."""
-    was_training = encoder.training
+    modes = [(m, m.training) for m in encoder.modules()]
     encoder.eval()
     try:
         return torch.cat([encoder(images[i:i + batch_size]) for i in range(0, images.shape[0], batch_size)], 0)
     finally:
-        encoder.train(was_training)
+        for m, training in modes:  # restore each module's own mode (batch norms may be pinned to eval)
+            m.training = training
 
 
 def make_pretraining_loss(objective: str, encoder: nn.Module, *, image_size: int, widths: Sequence[int],
@@ -538,6 +539,12 @@ def _val_mse(head: nn.Module, inputs: Sequence[torch.Tensor], action: torch.Tens
     return float((loc - action).pow(2).sum(-1).mean())
 
 
+def _batchnorm_eval(module: nn.Module) -> None:
+    for m in module.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
 class StandardizedHead(nn.Module):
     """A policy head whose concatenated inputs are standardised with fixed statistics of the training demos.
 
@@ -576,6 +583,7 @@ def train_bc_policy(
     lr_finetune: float = 1e-4,
     num_checkpoints: int = 4,
     standardize: bool = True,
+    batchnorm_eval: bool = True,
     seed: int = 0,
     image_key=None,
     state_key=None,
@@ -615,6 +623,10 @@ def train_bc_policy(
         num_checkpoints: checkpoints compared by held-out MSE.
         standardize: standardise the head's inputs with the training demos' mean / std (of the latents of the
             encoder as given, and of the states); without it the unscaled MetaWorld states train the oracle slowly.
+        batchnorm_eval: keep the encoder's batch norms on their (pretraining) running statistics while it is
+            finetuned. Switching them to batch statistics of small, correlated demo batches at the start of LP-FT's
+            finetune phase shifted the latents so much that the held-out MSE rose tenfold (0.027 -> 0.23-0.30)
+            and success fell from 1.0 to 0 in our cpu runs.
         seed: seeds the init and the batches.
         image_key, state_key, object_state_key, action_key: entry names (defaults from :mod:`torchrl_skills.keys`).
 
@@ -676,6 +688,8 @@ def train_bc_policy(
         if ft_steps else None
     n = train.batch_size[0]
     total = head_steps + ft_steps
+    if ft_steps and not two_phase and batchnorm_eval:
+        _batchnorm_eval(enc)
 
     def val_error(finetuning: bool) -> float:
         if mode == "state":
@@ -709,6 +723,8 @@ def train_bc_policy(
         losses.append(float(out["loss_bc"].detach()))
         if two_phase and step == head_steps:
             sched.step_epoch()  # linear probe done: finetune everything
+            if batchnorm_eval:
+                _batchnorm_eval(enc)
         if step in check_at:
             err = val_error(finetuning)
             if err < best["val_mse"]:
