@@ -160,7 +160,7 @@ def smoke() -> SkillsPipelineConfig:
 
 
 def cpu() -> SkillsPipelineConfig:
-    """~25 min on a 2-core CPU: state features (proprio + padded object state + task id), Lift held out.
+    """10-20 min on a 2-core CPU (8.5 min measured at load 5, 19 min at load 11): state features (proprio + padded object state + task id), Lift held out.
 
     Collect 12 demos each of Stack / PickPlaceCan / PickPlaceMilk (pretraining) and Lift (held out); pretrain each
     method once (30 epochs), finetune on Lift with 3 seeds (150 epochs = 900 steps of batch 2), 6 rollouts
