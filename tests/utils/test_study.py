@@ -65,8 +65,8 @@ def test_bc_modes_touch_the_right_parameters(mode):
     out = study.train_bc_policy(mode, _steps(24, 0), _steps(8, 1), encoder=enc, hidden=(16,), steps=3, batch_size=8,
                                 finetune_steps=3, finetune_batch_size=4, num_checkpoints=2, seed=0)
     assert math.isfinite(out["val_mse"]) and out["best_step"] is not None
-    if mode == "lpft":
-        assert out["best_step"] > 3, "LP-FT checkpoints are taken in the finetuning phase"
+    if mode in ("lpft", "random"):
+        assert out["best_step"] >= 3, "LP-FT candidates: the probe's end and the finetuning phase"
     if mode in ("frozen", "state"):
         assert out["best_step"] <= 3, "head-only modes run the head phase only"
     if enc is not None:

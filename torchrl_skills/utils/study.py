@@ -584,6 +584,7 @@ def train_bc_policy(
     num_checkpoints: int = 4,
     standardize: bool = True,
     batchnorm_eval: bool = True,
+    warmup_fraction: float = 0.25,
     seed: int = 0,
     image_key=None,
     state_key=None,
@@ -604,8 +605,8 @@ def train_bc_policy(
       reference gets the same optimisation budget as the pretrained LP-FT cells, so only pretraining differs).
 
     Encoders are copied, never changed in place. The held-out action MSE on ``val`` is measured at
-    ``num_checkpoints`` evenly spaced steps of the last phase and the checkpoint with the lowest one is kept
-    (Paper B A.2).
+    ``num_checkpoints`` evenly spaced steps of the last phase (plus, for LP-FT and the random CNN, the end of the
+    linear probe) and the checkpoint with the lowest one is kept (Paper B A.2's offline selection).
 
     Args:
         mode: one of ``"frozen"``, ``"lpft"``, ``"finetune"``, ``"state"``, ``"random"``.
@@ -627,6 +628,8 @@ def train_bc_policy(
             finetuned. Switching them to batch statistics of small, correlated demo batches at the start of LP-FT's
             finetune phase shifted the latents so much that the held-out MSE rose tenfold (0.027 -> 0.23-0.30)
             and success fell from 1.0 to 0 in our cpu runs.
+        warmup_fraction: the finetune phase's learning rates rise linearly over this share of its steps. Adam's
+            first steps move every encoder weight by about the full rate, which wrecked the probe's solution.
         seed: seeds the init and the batches.
         image_key, state_key, object_state_key, action_key: entry names (defaults from :mod:`torchrl_skills.keys`).
 
@@ -703,11 +706,21 @@ def train_bc_policy(
     last_start = head_steps if ft_steps else 0
     span = total - last_start
     check_at = sorted({last_start + max(1, round(span * (i + 1) / num_checkpoints)) for i in range(num_checkpoints)})
+    if two_phase:
+        check_at = sorted(set(check_at) | {head_steps})  # the linear probe's end is a candidate checkpoint too
+    warmup = max(1, round(warmup_fraction * ft_steps)) if ft_steps else 0
+    base_lrs = None
     best = {"val_mse": math.inf, "best_step": None, "head": None, "encoder": None}
     losses = []
     head.train()
     for step in range(1, total + 1):
         finetuning = step > head_steps
+        if finetuning and warmup:
+            if base_lrs is None:
+                base_lrs = [g["lr"] for g in sched.optimizer.param_groups]
+            k = step - head_steps
+            for g, lr in zip(sched.optimizer.param_groups, base_lrs):
+                g["lr"] = lr * min(1.0, k / warmup)
         idx = torch.randint(n, (finetune_batch_size if finetuning else batch_size,), generator=gen)
         if mode == "state":
             out = head_loss(train[idx].select(object_state_key, state_key, action_key))
