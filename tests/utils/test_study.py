@@ -72,7 +72,8 @@ def test_bc_modes_touch_the_right_parameters(mode):
     if enc is not None:
         torch.testing.assert_close(enc.fc_loc.weight, before)  # the caller's encoder is never changed
         trained = not torch.equal(out["encoder"].fc_loc.weight, before)
-        assert trained == (mode in ("lpft", "finetune", "random"))
+        finetuned = mode == "finetune" or (mode in ("lpft", "random") and out["best_step"] > 3)
+        assert trained == finetuned, "the returned encoder changed exactly when a finetuned checkpoint was kept"
     policy = study.make_eval_policy(out)
     td = _steps(1, 2)[0].exclude(keys.ACTION)  # an unbatched env step
     assert policy(td)[keys.ACTION].shape == (4,)
