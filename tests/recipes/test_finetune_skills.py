@@ -1,6 +1,6 @@
 import pytest
 
-from _paper_a_data import write_demos
+from torchrl_skills.testing import write_multitask_demos as write_demos
 from torchrl_skills.evaluation.metrics import ResultsTable
 from torchrl_skills.recipes import finetune_skills as F
 from torchrl_skills.recipes import pretrain_skills as P

@@ -3,7 +3,7 @@ import json
 import torch
 import pytest
 
-from _paper_a_data import write_demos
+from torchrl_skills.testing import write_multitask_demos as write_demos
 from torchrl_skills.recipes import pretrain_skills as P
 from torchrl_skills.recipes.cli import make_config
 from torchrl_skills.utils.training import checkpoint_path

@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from _paper_a_data import write_demos
+from torchrl_skills.testing import write_multitask_demos as write_demos
 from torchrl_skills.evaluation.metrics import ResultsTable
 from torchrl_skills.recipes import skills_pipeline as S
 from torchrl_skills.recipes.cli import make_config

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from _paper_a_data import write_demos
+from torchrl_skills.testing import write_multitask_demos as write_demos
 from torchrl_skills.recipes import train_bc as B
 
 

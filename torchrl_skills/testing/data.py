@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from torchrl_skills import keys
 
 __all__ = [
-    "make_episode", "make_dataset", "default_lengths",
+    "make_episode", "make_dataset", "default_lengths", "write_multitask_demos",
     "write_robomimic_hdf5", "write_libero_hdf5", "rotate_180", "flip_rows",
 ]
 
@@ -127,6 +127,43 @@ def make_dataset(
             writer.add_episode(make_episode(T, seed=seed + i, **episode_kwargs), task=f"task_{k}",
                                language=f"do task {k}")
     return DemoDataset.open(root)
+
+
+#: Task names of the skills pipeline's cpu preset (3 pretraining tasks + the held-out one).
+PIPELINE_TASKS = ("Stack", "PickPlaceCan", "PickPlaceMilk", "Lift")
+
+
+def write_multitask_demos(
+    root: str | os.PathLike,
+    per_task: int = 2,
+    tasks: Sequence[str] = PIPELINE_TASKS,
+    lengths: Sequence[int] = (9, 13, 11, 7),
+):
+    """Synthetic demos shaped like the skills pipeline's robosuite demos, so its recipes run in seconds.
+
+    9-d proprio, object state padded to 23 dims, 7-d actions, no pixels; ``per_task`` episodes per task name
+    (contiguous), episode ``i`` of length ``lengths[i % len(lengths)]`` and seed ``i``, language ``"do <task>"``.
+
+    Returns:
+        ``root``.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_skills.data import DemoDataset
+        >>> root = write_multitask_demos(tempfile.mkdtemp() + "/demos", per_task=1)
+        >>> DemoDataset.open(root).num_episodes
+        4
+    """
+    from torchrl_skills.data import DemoWriter
+
+    with DemoWriter(root, metadata={"env": "synthetic"}) as writer:
+        i = 0
+        for task in tasks:
+            for _ in range(per_task):
+                writer.add_episode(make_episode(lengths[i % len(lengths)], seed=i, image_keys=(), object_dim=23),
+                                   task=task, language=f"do {task}")
+                i += 1
+    return root
 
 
 def flip_rows(img: np.ndarray) -> np.ndarray:
