@@ -62,6 +62,46 @@ PRIOR = "prior"
 #: Recurrent hidden states carried while acting.
 RECURRENT_STATE = "recurrent_state"
 
+# ------------------------------------------------- skill model (derived keys)
+# Written by :mod:`torchrl_skills.modules.skills` (also importable from there under the same names).
+#: q outputs (same inner keys as the prior).
+POSTERIOR_LOGITS = (POSTERIOR, *SKILL_LOGITS)
+POSTERIOR_LOC = (POSTERIOR, *SKILL_LOC)
+POSTERIOR_SCALE = (POSTERIOR, *SKILL_SCALE)
+#: Which of the n parameter sets each step uses (int64 [*B, T]).
+POSTERIOR_SET_INDEX = (POSTERIOR, "skill", "set_index")
+#: argmax_k q(k_t) and the posterior mean z of that skill (written by ``SkillModel.infer_skills``).
+POSTERIOR_INDEX = (POSTERIOR, *SKILL_INDEX)
+POSTERIOR_PARAM = (POSTERIOR, *SKILL_PARAM)
+#: pi^K / pi^Z outputs.
+PRIOR_LOGITS = (PRIOR, *SKILL_LOGITS)
+PRIOR_LOC = (PRIOR, *SKILL_LOC)
+PRIOR_SCALE = (PRIOR, *SKILL_SCALE)
+#: Root of the pi^A head parameters (inputs of ``GMMGripperDistribution``).
+ACTION_DIST = "action_dist"
+#: GMM mixture logits, component means / scales and gripper logits of pi^A.
+ACTION_LOGITS = (ACTION_DIST, "logits")
+ACTION_LOC = (ACTION_DIST, "loc")
+ACTION_SCALE = (ACTION_DIST, "scale")
+ACTION_GRIPPER_LOGITS = (ACTION_DIST, "gripper_logits")
+#: Recurrent states of pi^K, pi^Z and the pi^A LSTM (h, c) carried while acting ([*B, layers, H]).
+HIDDEN_PI_K = (RECURRENT_STATE, "pi_k")
+HIDDEN_PI_Z = (RECURRENT_STATE, "pi_z")
+HIDDEN_PI_A_H = (RECURRENT_STATE, "pi_a_h")
+HIDDEN_PI_A_C = (RECURRENT_STATE, "pi_a_c")
+#: Previous action carried while acting when pi^K/pi^Z condition on a_{t-1} ([*B, action_dim]).
+PREV_ACTION = (RECURRENT_STATE, "prev_action")
+
+# ------------------------------------------------------------------ policies
+#: Gaussian policy parameters (torchrl's conventional names, which ``torchrl.objectives.BCLoss`` also
+#: recognises as a stochastic actor); written by :mod:`torchrl_skills.modules.policies`.
+POLICY_LOC = "loc"
+POLICY_SCALE = "scale"
+
+# ---------------------------------------------------------------------- data
+#: Flattened simulator state of each step (robomimic / LIBERO ``states``), float64, used to replay demos.
+SIM_STATE = "sim_state"
+
 # ------------------------------------------------------------ representations
 #: A representation's output.
 LATENT = ("encoder", "latent")

@@ -35,8 +35,8 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: Flattened simulator state of each step (robomimic / LIBERO ``states``), float64, used to replay demos.
-SIM_STATE = "sim_state"
+#: Flattened simulator state of each step (alias of :data:`torchrl_skills.keys.SIM_STATE`).
+SIM_STATE = keys.SIM_STATE
 
 #: robomimic obs name → our key.
 ROBOMIMIC_IMAGE_KEYS = {"agentview_image": keys.IMAGE, "robot0_eye_in_hand_image": keys.WRIST_IMAGE}

@@ -45,10 +45,10 @@ POLICY_PRESETS: dict[str, tuple[int, ...]] = {
     "paper": (2048, 2048, 2048, 2048),
 }
 
-#: Default entries the policy writes for its Gaussian parameters (torchrl's conventional names,
-#: which ``torchrl.objectives.BCLoss`` also recognises as a stochastic actor).
-LOC_KEY = "loc"
-SCALE_KEY = "scale"
+#: Default entries the policy writes for its Gaussian parameters (aliases of :data:`torchrl_skills.keys.POLICY_LOC`
+#: / :data:`torchrl_skills.keys.POLICY_SCALE`).
+LOC_KEY = keys.POLICY_LOC
+SCALE_KEY = keys.POLICY_SCALE
 
 
 class GaussianMLP(nn.Module):

@@ -89,31 +89,25 @@ __all__ = [
 ]
 
 # ----------------------------------------------------------------- derived keys
-#: q outputs (same inner keys as the prior).
-POSTERIOR_LOGITS = (keys.POSTERIOR, *keys.SKILL_LOGITS)
-POSTERIOR_LOC = (keys.POSTERIOR, *keys.SKILL_LOC)
-POSTERIOR_SCALE = (keys.POSTERIOR, *keys.SKILL_SCALE)
-#: Which of the n parameter sets each step uses (int64 [*B, T]).
-POSTERIOR_SET_INDEX = (keys.POSTERIOR, "skill", "set_index")
-#: argmax_k q(k_t) and the posterior mean z of that skill (written by :meth:`SkillModel.infer_skills`).
-POSTERIOR_INDEX = (keys.POSTERIOR, *keys.SKILL_INDEX)
-POSTERIOR_PARAM = (keys.POSTERIOR, *keys.SKILL_PARAM)
-#: π^K / π^Z outputs.
-PRIOR_LOGITS = (keys.PRIOR, *keys.SKILL_LOGITS)
-PRIOR_LOC = (keys.PRIOR, *keys.SKILL_LOC)
-PRIOR_SCALE = (keys.PRIOR, *keys.SKILL_SCALE)
-#: π^A head parameters (inputs of :class:`~torchrl_skills.modules.heads.GMMGripperDistribution`).
-ACTION_LOGITS = ("action_dist", "logits")
-ACTION_LOC = ("action_dist", "loc")
-ACTION_SCALE = ("action_dist", "scale")
-ACTION_GRIPPER_LOGITS = ("action_dist", "gripper_logits")
-#: Recurrent states carried while acting ([*B, layers, H]).
-HIDDEN_PI_K = (keys.RECURRENT_STATE, "pi_k")
-HIDDEN_PI_Z = (keys.RECURRENT_STATE, "pi_z")
-HIDDEN_PI_A_H = (keys.RECURRENT_STATE, "pi_a_h")
-HIDDEN_PI_A_C = (keys.RECURRENT_STATE, "pi_a_c")
-#: Previous action carried while acting when π^K/π^Z condition on a_{t-1} ([*B, action_dim]).
-PREV_ACTION = (keys.RECURRENT_STATE, "prev_action")
+# Defined (and documented) in :mod:`torchrl_skills.keys`; re-exported here under their historical names.
+POSTERIOR_LOGITS = keys.POSTERIOR_LOGITS
+POSTERIOR_LOC = keys.POSTERIOR_LOC
+POSTERIOR_SCALE = keys.POSTERIOR_SCALE
+POSTERIOR_SET_INDEX = keys.POSTERIOR_SET_INDEX
+POSTERIOR_INDEX = keys.POSTERIOR_INDEX
+POSTERIOR_PARAM = keys.POSTERIOR_PARAM
+PRIOR_LOGITS = keys.PRIOR_LOGITS
+PRIOR_LOC = keys.PRIOR_LOC
+PRIOR_SCALE = keys.PRIOR_SCALE
+ACTION_LOGITS = keys.ACTION_LOGITS
+ACTION_LOC = keys.ACTION_LOC
+ACTION_SCALE = keys.ACTION_SCALE
+ACTION_GRIPPER_LOGITS = keys.ACTION_GRIPPER_LOGITS
+HIDDEN_PI_K = keys.HIDDEN_PI_K
+HIDDEN_PI_Z = keys.HIDDEN_PI_Z
+HIDDEN_PI_A_H = keys.HIDDEN_PI_A_H
+HIDDEN_PI_A_C = keys.HIDDEN_PI_A_C
+PREV_ACTION = keys.PREV_ACTION
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim: int | Sequence[int]) -> torch.Tensor:
