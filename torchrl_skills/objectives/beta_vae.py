@@ -32,10 +32,10 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import LossModule
 
 from torchrl_skills import keys
 from torchrl_skills.modules.fitvid import to_float_image
+from torchrl_skills.objectives._common import KeyedLoss, valid_mask
 
 __all__ = ["BetaVAELoss", "gaussian_kl_standard_normal", "vae_terms"]
 
@@ -52,14 +52,21 @@ def gaussian_kl_standard_normal(loc: torch.Tensor, scale: torch.Tensor) -> torch
     return 0.5 * (scale.pow(2) + loc.pow(2) - 1.0 - 2.0 * scale.log()).sum(-1)
 
 
-def _posterior(encoder: nn.Module, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    posterior = getattr(encoder, "posterior", None)
-    if posterior is None:
+def _require_posterior(encoder: nn.Module) -> None:
+    if not callable(getattr(encoder, "posterior", None)):
         raise TypeError(
-            f"{type(encoder).__name__} has no posterior(image) -> (loc, scale) method; the beta-VAE "
-            "objectives need a Gaussian encoder such as FitVidEncoder(variational=True)"
+            f"{type(encoder).__name__} has no posterior(image) -> (loc, scale) method; the beta-VAE objectives "
+            "need a Gaussian encoder, e.g. FitVidEncoder(variational=True)"
         )
-    return posterior(image)
+
+
+def _posterior_check(encoder: nn.Module) -> None:
+    _require_posterior(encoder)
+    if getattr(encoder, "variational", True) is False:
+        raise TypeError(
+            f"{type(encoder).__name__} was built with variational=False; build it with variational=True "
+            "for BetaVAELoss / ForwardPredictionLoss"
+        )
 
 
 def vae_terms(
@@ -77,7 +84,8 @@ def vae_terms(
     ``"mse"`` (per-pixel mean squared error) and ``"kl"`` (closed-form KL to N(0, I)), plus the
     ``"loc"`` / ``"scale"`` of the posterior ``[N, D]``.
     """
-    loc, scale = _posterior(encoder, source)
+    _require_posterior(encoder)
+    loc, scale = encoder.posterior(source)
     z = loc + scale * torch.randn_like(scale)
     pred = decoder(z) if cond is None else decoder(z, cond)
     target = to_float_image(target).to(pred.dtype)
@@ -89,19 +97,46 @@ def vae_terms(
     return {"recon": recon, "mse": mse, "kl": gaussian_kl_standard_normal(loc, scale), "loc": loc, "scale": scale}
 
 
-def _valid_mask(tensordict: TensorDictBase, mask_key: NestedKey, shape: torch.Size) -> torch.Tensor | None:
-    mask = tensordict.get(mask_key, None)
-    if mask is None:
-        return None
-    mask = mask.bool()
-    while mask.ndim > len(shape) and mask.shape[-1] == 1:
-        mask = mask.squeeze(-1)
-    if mask.shape != shape:
-        raise ValueError(f"mask {mask_key!r} has shape {tuple(mask.shape)}, expected the batch shape {tuple(shape)}")
-    return mask
+class _VAELoss(KeyedLoss):
+    """Shared part of :class:`BetaVAELoss` and ``ForwardPredictionLoss``: checks and stores ``beta`` /
+    ``reconstruction``, makes the encoder and decoder functional, and turns source / target frames
+    into the ``loss_reconstruction``, ``loss_kl``, ``kl``, ``mse`` entries."""
+
+    out_keys = ["loss_reconstruction", "loss_kl", "kl", "mse"]
+
+    encoder: nn.Module
+    encoder_params: TensorDictParams
+    target_encoder_params: TensorDictParams
+    decoder: nn.Module
+    decoder_params: TensorDictParams
+    target_decoder_params: TensorDictParams
+
+    def __init__(self, encoder: nn.Module, decoder: nn.Module, *, beta: float, reconstruction: str) -> None:
+        super().__init__()
+        if beta < 0:
+            raise ValueError(f"beta must be >= 0, got {beta}")
+        if reconstruction not in _RECON:
+            raise ValueError(f"reconstruction={reconstruction!r}; expected one of {_RECON}")
+        _posterior_check(encoder)
+        self.beta = float(beta)
+        self.reconstruction = reconstruction
+        self.convert_to_functional(encoder, "encoder")
+        self.convert_to_functional(decoder, "decoder")
+
+    def _vae_loss(self, source: torch.Tensor, target: torch.Tensor, cond: torch.Tensor | None = None) -> TensorDict:
+        with self.encoder_params.to_module(self.encoder), self.decoder_params.to_module(self.decoder):
+            terms = vae_terms(self.encoder, self.decoder, source, target, cond, reconstruction=self.reconstruction)
+        return TensorDict(
+            {
+                "loss_reconstruction": terms["recon"].mean(),
+                "loss_kl": self.beta * terms["kl"].mean(),
+                "kl": terms["kl"].mean().detach(),
+                "mse": terms["mse"].mean().detach(),
+            }
+        )
 
 
-class BetaVAELoss(LossModule):
+class BetaVAELoss(_VAELoss):
     """beta-VAE reconstruction loss: ``loss_reconstruction + loss_kl`` (``loss_kl`` already has beta).
 
     Args:
@@ -143,69 +178,15 @@ class BetaVAELoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    out_keys = ["loss_reconstruction", "loss_kl", "kl", "mse"]
-
-    encoder: nn.Module
-    encoder_params: TensorDictParams
-    target_encoder_params: TensorDictParams
-    decoder: nn.Module
-    decoder_params: TensorDictParams
-    target_decoder_params: TensorDictParams
 
     def __init__(self, encoder: nn.Module, decoder: nn.Module, *, beta: float = 1e-4, reconstruction: str = "mean") -> None:
-        super().__init__()
-        if beta < 0:
-            raise ValueError(f"beta must be >= 0, got {beta}")
-        if reconstruction not in _RECON:
-            raise ValueError(f"reconstruction={reconstruction!r}; expected one of {_RECON}")
-        _posterior_check(encoder)
-        self.beta = float(beta)
-        self.reconstruction = reconstruction
-        self.convert_to_functional(encoder, "encoder")
-        self.convert_to_functional(decoder, "decoder")
-
-    def set_keys(self, **kwargs) -> "LossModule":
-        """Changes the entries read (names of ``_AcceptedKeys``); returns ``self``."""
-        super().set_keys(**kwargs)
-        return self
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    @property
-    def in_keys(self):
-        return [self.tensor_keys.image, self.tensor_keys.mask]
+        super().__init__(encoder, decoder, beta=beta, reconstruction=reconstruction)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        image = tensordict.get(self.tensor_keys.image, None)
-        if image is None:
-            raise KeyError(f"BetaVAELoss: no {self.tensor_keys.image!r} entry in the input; set_keys(image=...)")
-        batch = image.shape[:-3]
-        mask = _valid_mask(tensordict, self.tensor_keys.mask, batch)
+        image = self._entry(tensordict, "image")
+        mask = valid_mask(tensordict, self.tensor_keys.mask, image.shape[:-3])
         frames = image[mask] if mask is not None else image.reshape(-1, *image.shape[-3:])
         if frames.shape[0] == 0:
             raise ValueError("BetaVAELoss: the batch has no valid frame (mask is all False)")
-        with self.encoder_params.to_module(self.encoder), self.decoder_params.to_module(self.decoder):
-            terms = vae_terms(self.encoder, self.decoder, frames, frames, reconstruction=self.reconstruction)
-        return TensorDict(
-            {
-                "loss_reconstruction": terms["recon"].mean(),
-                "loss_kl": self.beta * terms["kl"].mean(),
-                "kl": terms["kl"].mean().detach(),
-                "mse": terms["mse"].mean().detach(),
-            }
-        )
-
-
-def _posterior_check(encoder: nn.Module) -> None:
-    if not callable(getattr(encoder, "posterior", None)):
-        raise TypeError(
-            f"{type(encoder).__name__} has no posterior(image) -> (loc, scale) method; build the encoder "
-            "with a Gaussian head, e.g. FitVidEncoder(variational=True)"
-        )
-    if getattr(encoder, "variational", True) is False:
-        raise TypeError(
-            f"{type(encoder).__name__} was built with variational=False; build it with variational=True "
-            "for BetaVAELoss / ForwardPredictionLoss"
-        )
+        return self._vae_loss(frames, frames)

@@ -20,14 +20,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import LossModule
 
 from torchrl_skills import keys
-from torchrl_skills.objectives.beta_vae import _RECON, _posterior_check, _valid_mask, vae_terms
+from torchrl_skills.objectives.beta_vae import _VAELoss
 
 __all__ = ["ForwardPredictionLoss", "action_chunks", "forward_pairs"]
 
@@ -58,7 +57,7 @@ def action_chunks(action: torch.Tensor, horizon: int) -> torch.Tensor:
     return chunks.transpose(-1, -2).flatten(-2)
 
 
-class ForwardPredictionLoss(LossModule):
+class ForwardPredictionLoss(_VAELoss):
     """Predict frame ``t + horizon`` from frame ``t`` through a beta-VAE bottleneck.
 
     Args:
@@ -104,14 +103,6 @@ class ForwardPredictionLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    out_keys = ["loss_reconstruction", "loss_kl", "kl", "mse"]
-
-    encoder: nn.Module
-    encoder_params: TensorDictParams
-    target_encoder_params: TensorDictParams
-    decoder: nn.Module
-    decoder_params: TensorDictParams
-    target_decoder_params: TensorDictParams
 
     def __init__(
         self,
@@ -123,14 +114,9 @@ class ForwardPredictionLoss(LossModule):
         beta: float = 1e-4,
         reconstruction: str = "mean",
     ) -> None:
-        super().__init__()
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
-        if beta < 0:
-            raise ValueError(f"beta must be >= 0, got {beta}")
-        if reconstruction not in _RECON:
-            raise ValueError(f"reconstruction={reconstruction!r}; expected one of {_RECON}")
-        _posterior_check(encoder)
+        super().__init__(encoder, decoder, beta=beta, reconstruction=reconstruction)
         cond_dim = getattr(decoder, "cond_dim", None)
         if cond_dim is not None and not condition_on_actions and cond_dim:
             raise ValueError(
@@ -143,18 +129,6 @@ class ForwardPredictionLoss(LossModule):
             )
         self.horizon = int(horizon)
         self.condition_on_actions = bool(condition_on_actions)
-        self.beta = float(beta)
-        self.reconstruction = reconstruction
-        self.convert_to_functional(encoder, "encoder")
-        self.convert_to_functional(decoder, "decoder")
-
-    def set_keys(self, **kwargs) -> "LossModule":
-        """Changes the entries read (names of ``_AcceptedKeys``); returns ``self``."""
-        super().set_keys(**kwargs)
-        return self
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
 
     @property
     def in_keys(self):
@@ -164,20 +138,10 @@ class ForwardPredictionLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.horizon
-        image = tensordict.get(self.tensor_keys.image, None)
-        if image is None:
-            raise KeyError(f"ForwardPredictionLoss: no {self.tensor_keys.image!r} entry; set_keys(image=...)")
-        if image.ndim != 5:
-            raise ValueError(
-                f"ForwardPredictionLoss needs video windows [B, T, C, H, W] (a batch_time sample), "
-                f"got {self.tensor_keys.image!r} with shape {tuple(image.shape)}"
-            )
-        B, T = image.shape[:2]
+        image, mask = self._videos(tensordict)
+        T = image.shape[1]
         if T <= n:
             raise ValueError(f"windows of T={T} steps are too short for horizon={n}; sample slices of > {n} steps")
-        mask = _valid_mask(tensordict, self.tensor_keys.mask, image.shape[:2])
-        if mask is None:
-            mask = torch.ones(B, T, dtype=torch.bool, device=image.device)
         pairs = forward_pairs(mask, n)
         if not pairs.any():
             raise ValueError(f"no valid (t, t+{n}) pair in the batch: every window has <= {n} valid steps")
@@ -192,13 +156,4 @@ class ForwardPredictionLoss(LossModule):
                     "which this batch lacks (action-free videos: use condition_on_actions=False)"
                 )
             cond = action_chunks(action, n)[pairs]
-        with self.encoder_params.to_module(self.encoder), self.decoder_params.to_module(self.decoder):
-            terms = vae_terms(self.encoder, self.decoder, source, target, cond, reconstruction=self.reconstruction)
-        return TensorDict(
-            {
-                "loss_reconstruction": terms["recon"].mean(),
-                "loss_kl": self.beta * terms["kl"].mean(),
-                "kl": terms["kl"].mean().detach(),
-                "mse": terms["mse"].mean().detach(),
-            }
-        )
+        return self._vae_loss(source, target, cond)

@@ -24,10 +24,9 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.modules import ProbabilisticActor
-from torchrl.objectives import LossModule
 
 from torchrl_skills import keys
-from torchrl_skills.objectives.beta_vae import _valid_mask
+from torchrl_skills.objectives._common import KeyedLoss, valid_mask
 
 __all__ = ["GaussianBCLoss"]
 
@@ -37,7 +36,7 @@ def _deterministic(dist) -> torch.Tensor:
     return sample if sample is not None else dist.mean
 
 
-class GaussianBCLoss(LossModule):
+class GaussianBCLoss(KeyedLoss):
     """BC loss for a Gaussian ``ProbabilisticActor`` (e.g. from ``make_gaussian_policy``).
 
     Args:
@@ -99,24 +98,14 @@ class GaussianBCLoss(LossModule):
         self.tanh_eps = float(tanh_eps)
         self.convert_to_functional(actor_network, "actor_network")
 
-    def set_keys(self, **kwargs) -> "LossModule":
-        """Changes the entries read (names of ``_AcceptedKeys``); returns ``self``."""
-        super().set_keys(**kwargs)
-        return self
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
     @property
     def in_keys(self):
         return list({*self.actor_network.in_keys, self.tensor_keys.action, self.tensor_keys.mask})
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        expert = tensordict.get(self.tensor_keys.action, None)
-        if expert is None:
-            raise KeyError(f"GaussianBCLoss: no expert action at {self.tensor_keys.action!r}; set_keys(action=...)")
-        mask = _valid_mask(tensordict, self.tensor_keys.mask, tensordict.batch_size)
+        expert = self._entry(tensordict, "action", what="expert action")
+        mask = valid_mask(tensordict, self.tensor_keys.mask, tensordict.batch_size)
         td = tensordict.copy()
         with self.actor_network_params.to_module(self.actor_network):
             dist = self.actor_network.get_dist(td)

@@ -30,10 +30,9 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import LossModule
 
 from torchrl_skills import keys
-from torchrl_skills.objectives.beta_vae import _valid_mask
+from torchrl_skills.objectives._common import KeyedLoss
 
 __all__ = ["TCNLoss", "TCNTriplets", "sample_tcn_triplets", "tcn_logits"]
 
@@ -134,7 +133,7 @@ def tcn_logits(anchor: torch.Tensor, positive: torch.Tensor, negative: torch.Ten
     return torch.stack([sim(anchor, positive), sim(anchor, negative), sim(anchor, other)], -1)
 
 
-class TCNLoss(LossModule):
+class TCNLoss(KeyedLoss):
     """Time-contrastive InfoNCE with similarity ``-||z_a - z_b||^2`` (Paper B §3).
 
     Args:
@@ -200,31 +199,9 @@ class TCNLoss(LossModule):
         self.generator = generator
         self.convert_to_functional(encoder, "encoder")
 
-    def set_keys(self, **kwargs) -> "LossModule":
-        """Changes the entries read (names of ``_AcceptedKeys``); returns ``self``."""
-        super().set_keys(**kwargs)
-        return self
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    @property
-    def in_keys(self):
-        return [self.tensor_keys.image, self.tensor_keys.mask]
-
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        image = tensordict.get(self.tensor_keys.image, None)
-        if image is None:
-            raise KeyError(f"TCNLoss: no {self.tensor_keys.image!r} entry; set_keys(image=...)")
-        if image.ndim != 5:
-            raise ValueError(
-                f"TCNLoss needs videos [B, T, C, H, W] (a batch_time sample), got {self.tensor_keys.image!r} "
-                f"with shape {tuple(image.shape)}"
-            )
-        mask = _valid_mask(tensordict, self.tensor_keys.mask, image.shape[:2])
-        if mask is None:
-            mask = torch.ones(image.shape[:2], dtype=torch.bool, device=image.device)
+        image, mask = self._videos(tensordict)
         t = sample_tcn_triplets(mask, num_per_video=self.num_per_video, generator=self.generator)
         frames = torch.cat(
             [image[t.video, t.i], image[t.video, t.j], image[t.video, t.k], image[t.other_video, t.other_frame]]
