@@ -20,14 +20,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
-
 from torchrl_skills import keys
 from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _check_task_ids
-from torchrl_skills.utils import load_checkpoint, make_logger, save_config, seed_everything
+from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, LogConfig, OptimConfig, epoch_batches, evaluation_hook, fit, open_demos,
-    resolve_checkpoint, results_from_history,
+    DataConfig, EvalConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, open_demos,
+    results_from_history, start_run,
 )
 
 log = logging.getLogger(__name__)
@@ -100,13 +98,8 @@ def load_skill_model(path, epoch: int = 0, device="cpu"):
     """Rebuild the skill model of a pretrain-skills checkpoint (its config is stored inside); returns (model, payload)."""
     from torchrl_skills.modules.skills import SkillModelConfig, make_skill_model
 
-    ckpt = resolve_checkpoint(path, epoch)
-    payload = torch.load(ckpt, map_location=device, weights_only=False)
-    if payload.get("kind") != "skills" or "model_config" not in payload:
-        raise ValueError(f"{ckpt} is not a pretrain-skills checkpoint (kind={payload.get('kind')!r})")
-    model = make_skill_model(SkillModelConfig(**payload["model_config"])).to(device)
-    load_checkpoint(ckpt, {"model": model}, restore_rng=False, map_location=device)
-    return model, payload | {"path": str(ckpt)}
+    return load_model_checkpoint(path, "skills", lambda c: make_skill_model(SkillModelConfig(**c)), epoch=epoch,
+                                 device=device, recipe="pretrain-skills")
 
 
 def main(cfg: FinetuneSkillsConfig) -> dict:
@@ -116,11 +109,7 @@ def main(cfg: FinetuneSkillsConfig) -> dict:
     from torchrl_skills.objectives.parameterized_skills import ParameterizedSkillLoss
 
     start = time.time()
-    if cfg.optim.num_threads:
-        torch.set_num_threads(cfg.optim.num_threads)
-    seed_everything(cfg.optim.seed)
-    run_dir = Path(cfg.log.run_dir)
-    save_config(cfg, run_dir / "config.json")
+    run_dir = start_run(cfg)
     model, payload = load_skill_model(cfg.pretrained, cfg.pretrained_epoch, cfg.optim.device)
     seed_everything(cfg.optim.seed)  # the data order / sampling noise do not depend on what loading consumed
     ds = open_demos(cfg.data)
@@ -128,7 +117,6 @@ def main(cfg: FinetuneSkillsConfig) -> dict:
     task_name = cfg.eval.dataset_task or cfg.data.tasks[0]
     task_id = ds.task_id(task_name)
     loss = ParameterizedSkillLoss.from_model(model, finetune=True, **dataclasses.asdict(cfg.loss))
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
     logger = make_logger(cfg.log.backend, run_dir, f"finetune-skills-{task_name}", project=cfg.log.project)
     skill_log: list = []
@@ -139,12 +127,8 @@ def main(cfg: FinetuneSkillsConfig) -> dict:
     hook, close = evaluation_hook(cfg.eval, make_actor, epochs=cfg.optim.epochs, task_id=task_id,
                                   record_key=keys.SKILL_INDEX, records=skill_log)
     try:
-        out = fit(
-            loss, optimizer, epoch_batches(loader), epochs=cfg.optim.epochs, ckpt_dir=run_dir / "checkpoints",
-            modules={"model": model}, checkpoint_every=cfg.optim.checkpoint_every, logger=logger,
-            grad_clip=cfg.optim.grad_clip or None, on_epoch_end=hook, desc=f"finetune-skills {task_name}",
-            device=cfg.optim.device, extra_state={"model_config": dataclasses.asdict(model.config), "kind": "skills"},
-        )
+        out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="skills", model_config=model.config, logger=logger,
+                        on_epoch_end=hook, desc=f"finetune-skills {task_name}")
     finally:
         close()
     pt = int(payload.get("epoch", -1))

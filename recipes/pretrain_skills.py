@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 
 from torchrl_skills import keys
-from torchrl_skills.utils import make_logger, save_config, seed_everything
-from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, epoch_batches, fit, open_demos
+from torchrl_skills.utils import make_logger
+from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +61,24 @@ def _model_config(**kw):
     return SkillModelConfig(**kw)
 
 
+def _smoke_model(num_tasks: int = 4):
+    """The smoke presets' tiny skill model (K = 3, Z = 2, widths 16, state features; shared with skills-pipeline)."""
+    return _model_config(
+        num_skills=3, param_dim=2, image_keys=(), state_dim=9, object_state_dim=23, num_tasks=num_tasks, task_embed_dim=4,
+        q_hidden=16, q_layers=1, q_head_hidden=(16,), prior_hidden=16, prior_layers=1, prior_head_hidden=(16,),
+        lstm_hidden=16, subpolicy_mlp=(16,), n_components=1,
+    )
+
+
+def _cpu_model(num_tasks: int = 4, object_state_dim: int = 23):
+    """The cpu presets' skill model (K = 6, Z = 2, widths 64, state features; shared with skills-pipeline)."""
+    return _model_config(
+        num_skills=6, param_dim=2, image_keys=(), state_dim=9, object_state_dim=object_state_dim, num_tasks=num_tasks,
+        task_embed_dim=8, q_hidden=64, q_layers=1, q_head_hidden=(64,), prior_hidden=64, prior_layers=1,
+        prior_head_hidden=(64,), lstm_hidden=64, subpolicy_mlp=(128,), n_components=1, action_min_scale=0.05,
+    )
+
+
 @dataclass
 class PretrainSkillsConfig:
     """pretrain-skills: multi-task demos in, skill-model checkpoints out."""
@@ -85,11 +103,7 @@ class PretrainSkillsConfig:
 
 def smoke() -> PretrainSkillsConfig:
     """Seconds: a tiny model, 2 epochs (tests point data.root at a synthetic dataset)."""
-    model = _model_config(
-        num_skills=3, param_dim=2, image_keys=(), state_dim=9, object_state_dim=23, num_tasks=4, task_embed_dim=4,
-        q_hidden=16, q_layers=1, q_head_hidden=(16,), prior_hidden=16, prior_layers=1, prior_head_hidden=(16,),
-        lstm_hidden=16, subpolicy_mlp=(16,), n_components=1,
-    )
+    model = _smoke_model(num_tasks=4)
     return PretrainSkillsConfig(
         data=DataConfig(root="runs/smoke/demos", batch_size=2), model=model,
         optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1),
@@ -100,11 +114,7 @@ def smoke() -> PretrainSkillsConfig:
 def cpu() -> PretrainSkillsConfig:
     """Minutes on a 2-core CPU (the skills-pipeline cpu sizes): state features (proprio + padded object state +
     task id), K = 6, widths 64, 30 epochs on the pipeline's pretraining tasks."""
-    model = _model_config(
-        num_skills=6, param_dim=2, image_keys=(), state_dim=9, object_state_dim=23, num_tasks=4, task_embed_dim=8,
-        q_hidden=64, q_layers=1, q_head_hidden=(64,), prior_hidden=64, prior_layers=1, prior_head_hidden=(64,),
-        lstm_hidden=64, subpolicy_mlp=(128,), n_components=1, action_min_scale=0.05,
-    )
+    model = _cpu_model(num_tasks=4, object_state_dim=23)
     return PretrainSkillsConfig(
         data=DataConfig(root="runs/skills-pipeline/demos", batch_size=4,
                         tasks=["robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk"]),
@@ -189,26 +199,17 @@ def main(cfg: PretrainSkillsConfig) -> dict:
     from torchrl_skills.objectives.parameterized_skills import ParameterizedSkillLoss
 
     start = time.time()
-    if cfg.optim.num_threads:
-        torch.set_num_threads(cfg.optim.num_threads)
-    seed_everything(cfg.optim.seed)
-    run_dir = Path(cfg.log.run_dir)
-    save_config(cfg, run_dir / "config.json")
+    run_dir = start_run(cfg)
     ds = open_demos(cfg.data)
     _check_task_ids(ds, cfg.model.num_tasks, "model")
     log.info("pretrain-skills: %d episodes, %d steps, tasks %s", ds.num_episodes, ds.num_steps,
              sorted({t["name"] for t in ds.metadata["tasks"] if t["task_id"] in set(ds.episode_task_ids)}))
     model = make_skill_model(cfg.model).to(cfg.optim.device)
     loss = ParameterizedSkillLoss.from_model(model, **dataclasses.asdict(cfg.loss))
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
     logger = make_logger(cfg.log.backend, run_dir, "pretrain-skills", project=cfg.log.project)
-    out = fit(
-        loss, optimizer, epoch_batches(loader), epochs=cfg.optim.epochs, ckpt_dir=run_dir / "checkpoints",
-        modules={"model": model}, checkpoint_every=cfg.optim.checkpoint_every, logger=logger,
-        grad_clip=cfg.optim.grad_clip or None, desc="pretrain-skills", device=cfg.optim.device,
-        extra_state={"model_config": dataclasses.asdict(cfg.model), "kind": "skills"},
-    )
+    out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="skills", model_config=cfg.model, logger=logger,
+                    desc="pretrain-skills")
     stats = segmentation_report(model, ds, run_dir, cfg.segmentation_demos) if ds.num_episodes else {}
     last = out["history"][-1] if out["history"] else {}
     return {

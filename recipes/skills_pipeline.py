@@ -34,7 +34,7 @@ import torch
 from torchrl_skills import keys
 from torchrl_skills.modules.bc import BCModelConfig
 from torchrl_skills.recipes import finetune_skills, pretrain_skills, train_bc
-from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _model_config
+from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model
 from torchrl_skills.utils import save_config
 from torchrl_skills.utils.training import DataConfig, EvalConfig, LogConfig, OptimConfig, PadObservation
 
@@ -133,21 +133,13 @@ class SkillsPipelineConfig:
 
 
 def _cpu_sizes(num_tasks: int, obj: int):
-    skill = _model_config(
-        num_skills=6, param_dim=2, image_keys=(), state_dim=9, object_state_dim=obj, num_tasks=num_tasks,
-        task_embed_dim=8, q_hidden=64, q_layers=1, q_head_hidden=(64,), prior_hidden=64, prior_layers=1,
-        prior_head_hidden=(64,), lstm_hidden=64, subpolicy_mlp=(128,), n_components=1, action_min_scale=0.05,
-    )
+    skill = _cpu_model(num_tasks=num_tasks, object_state_dim=obj)
     return skill, BCModelConfig.like(skill)
 
 
 def smoke() -> SkillsPipelineConfig:
     """About a minute: 2 tiny tasks' demos, 1 seed... for tests (real robosuite collection, state only)."""
-    skill = _model_config(
-        num_skills=3, param_dim=2, image_keys=(), state_dim=9, object_state_dim=23, num_tasks=2, task_embed_dim=4,
-        q_hidden=16, q_layers=1, q_head_hidden=(16,), prior_hidden=16, prior_layers=1, prior_head_hidden=(16,),
-        lstm_hidden=16, subpolicy_mlp=(16,), n_components=1,
-    )
+    skill = _smoke_model(num_tasks=2)
     return SkillsPipelineConfig(
         run_dir="runs/smoke/skills-pipeline",
         collect=CollectConfig(train_tasks=["Stack"], heldout_task="Lift", demos_per_task=1, horizon=200),

@@ -16,20 +16,16 @@ Reference:
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
-
-import torch
 
 from torchrl_skills.modules.bc import BCModelConfig, make_bc_model
 from torchrl_skills.recipes.pretrain_skills import _check_task_ids
-from torchrl_skills.utils import load_checkpoint, make_logger, save_config, seed_everything
+from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, LogConfig, OptimConfig, epoch_batches, evaluation_hook, fit, open_demos,
-    resolve_checkpoint, results_from_history,
+    DataConfig, EvalConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, open_demos,
+    results_from_history, start_run,
 )
 
 log = logging.getLogger(__name__)
@@ -116,13 +112,8 @@ PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
 
 def load_bc_model(path, epoch: int = 0, device="cpu"):
     """Rebuild the BC actor of a train-bc checkpoint; returns (actor, payload)."""
-    ckpt = resolve_checkpoint(path, epoch)
-    payload = torch.load(ckpt, map_location=device, weights_only=False)
-    if payload.get("kind") != "bc" or "model_config" not in payload:
-        raise ValueError(f"{ckpt} is not a train-bc checkpoint (kind={payload.get('kind')!r})")
-    actor = make_bc_model(BCModelConfig(**payload["model_config"])).to(device)
-    load_checkpoint(ckpt, {"model": actor}, restore_rng=False, map_location=device)
-    return actor, payload | {"path": str(ckpt)}
+    return load_model_checkpoint(path, "bc", lambda c: make_bc_model(BCModelConfig(**c)), epoch=epoch, device=device,
+                                 recipe="train-bc")
 
 
 def main(cfg: TrainBCConfig) -> dict:
@@ -131,11 +122,7 @@ def main(cfg: TrainBCConfig) -> dict:
     from torchrl_skills.objectives.bc import SequenceBCLoss
 
     start = time.time()
-    if cfg.optim.num_threads:
-        torch.set_num_threads(cfg.optim.num_threads)
-    seed_everything(cfg.optim.seed)
-    run_dir = Path(cfg.log.run_dir)
-    save_config(cfg, run_dir / "config.json")
+    run_dir = start_run(cfg)
     payload: dict = {}
     if cfg.init_from:
         actor, payload = load_bc_model(cfg.init_from, cfg.init_epoch, cfg.optim.device)
@@ -147,7 +134,6 @@ def main(cfg: TrainBCConfig) -> dict:
     ds = open_demos(cfg.data)
     _check_task_ids(ds, model_cfg.num_tasks, "model")
     loss = SequenceBCLoss(actor, gripper_dim=-1 if model_cfg.gripper else None)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
     task_name = cfg.eval.dataset_task or (cfg.data.tasks[0] if cfg.data.tasks else "")
     logger = make_logger(cfg.log.backend, run_dir, f"train-bc-{cfg.stage}", project=cfg.log.project)
@@ -155,12 +141,8 @@ def main(cfg: TrainBCConfig) -> dict:
     if cfg.stage == "finetune":
         hook, close = evaluation_hook(cfg.eval, lambda: actor, epochs=cfg.optim.epochs, task_id=ds.task_id(task_name))
     try:
-        out = fit(
-            loss, optimizer, epoch_batches(loader), epochs=cfg.optim.epochs, ckpt_dir=run_dir / "checkpoints",
-            modules={"model": actor}, checkpoint_every=cfg.optim.checkpoint_every, logger=logger,
-            grad_clip=cfg.optim.grad_clip or None, on_epoch_end=hook, desc=f"train-bc {cfg.stage}",
-            device=cfg.optim.device, extra_state={"model_config": dataclasses.asdict(model_cfg), "kind": "bc"},
-        )
+        out = fit_model(loss, actor, loader, cfg.optim, run_dir, kind="bc", model_config=model_cfg, logger=logger,
+                        on_epoch_end=hook, desc=f"train-bc {cfg.stage}")
     finally:
         close()
     last = out["history"][-1] if out["history"] else {}

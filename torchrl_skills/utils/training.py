@@ -35,13 +35,14 @@ from tensordict import TensorDictBase
 
 from torchrl_skills import keys
 from torchrl_skills.utils.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from torchrl_skills.utils.run import NullLogger, progress
+from torchrl_skills.utils.config import save_config
+from torchrl_skills.utils.run import NullLogger, progress, seed_everything
 
 __all__ = [
     "fit", "checkpoint_path", "sum_losses", "log_metrics",
     "DataConfig", "OptimConfig", "LogConfig", "EvalConfig", "open_demos", "epoch_batches",
     "recurrent_env_transforms", "make_eval_env", "PadObservation", "evaluation_hook", "results_from_history",
-    "resolve_checkpoint",
+    "resolve_checkpoint", "start_run", "fit_model", "load_model_checkpoint",
 ]
 
 log = logging.getLogger(__name__)
@@ -477,3 +478,88 @@ def resolve_checkpoint(path: str | os.PathLike, epoch: int = 0) -> Path:
             if last is not None:
                 return last
     raise FileNotFoundError(f"no checkpoint at {path} (expected a .pt file or a directory with ckpt_*.pt)")
+
+
+def start_run(cfg, *, optim: OptimConfig | None = None, run_dir: str | os.PathLike | None = None) -> Path:
+    """The start of every recipe's ``main``: torch threads, seed, run directory with the resolved ``config.json``.
+
+    Args:
+        cfg: the recipe config (saved to ``<run_dir>/config.json``).
+
+    Keyword Args:
+        optim: its :class:`OptimConfig` (default ``cfg.optim``): ``num_threads`` (0 leaves torch's default) and ``seed``.
+        run_dir: the run directory (default ``cfg.log.run_dir``).
+
+    Returns:
+        The run directory.
+    """
+    optim = optim if optim is not None else cfg.optim
+    run_dir = Path(run_dir if run_dir is not None else cfg.log.run_dir)
+    if optim.num_threads:
+        torch.set_num_threads(optim.num_threads)
+    seed_everything(optim.seed)
+    save_config(cfg, run_dir / "config.json")
+    return run_dir
+
+
+def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, optim: OptimConfig,
+              run_dir: str | os.PathLike, *, kind: str, model_config, logger=None,
+              on_epoch_end: Callable[[int, dict], Mapping[str, Any] | None] | None = None, desc: str = "train") -> dict:
+    """:func:`fit` a recipe's ``model`` with Adam over ``loss_module``'s parameters, as ``optim`` says.
+
+    Checkpoints go to ``<run_dir>/checkpoints`` and carry ``model_config`` (a dataclass, stored as a dict) and
+    ``kind``, which :func:`load_model_checkpoint` reads back to rebuild the model.
+
+    Args:
+        loss_module: the loss (its parameters are optimised).
+        model: saved as ``"model"`` in each checkpoint.
+        loader: an EpisodeLoader (epoch e uses the shuffle seeded with seed + e, see :func:`epoch_batches`).
+        optim: epochs, lr, weight decay, gradient clipping, checkpoint period, device.
+        run_dir: the run directory.
+
+    Keyword Args:
+        kind: what the checkpoint holds (e.g. ``"skills"``, ``"bc"``).
+        model_config: the dataclass the model was built from.
+        logger, on_epoch_end, desc: as in :func:`fit`.
+
+    Returns:
+        What :func:`fit` returns.
+    """
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=optim.lr, weight_decay=optim.weight_decay)
+    return fit(
+        loss_module, optimizer, epoch_batches(loader), epochs=optim.epochs, ckpt_dir=Path(run_dir) / "checkpoints",
+        modules={"model": model}, checkpoint_every=optim.checkpoint_every, logger=logger,
+        grad_clip=optim.grad_clip or None, on_epoch_end=on_epoch_end, desc=desc, device=optim.device,
+        extra_state={"model_config": dataclasses.asdict(model_config), "kind": kind},
+    )
+
+
+def load_model_checkpoint(path: str | os.PathLike, kind: str, build_fn: Callable[[dict], torch.nn.Module], *,
+                          epoch: int = 0, device: torch.device | str = "cpu", recipe: str | None = None):
+    """Rebuild the model of a checkpoint written by :func:`fit_model`; returns ``(model, payload)``.
+
+    Args:
+        path: a checkpoint file, or a run / checkpoint directory (see :func:`resolve_checkpoint`).
+        kind: the ``kind`` the checkpoint must hold.
+        build_fn: ``build_fn(model_config_dict) -> model`` (e.g. ``lambda c: make_bc_model(BCModelConfig(**c))``).
+
+    Keyword Args:
+        epoch: which epoch's checkpoint in a directory (0 = the latest).
+        device: where the model and tensors go.
+        recipe: the recipe that writes such checkpoints, for the error message (default: ``kind``).
+
+    Returns:
+        The model with the checkpoint's weights (the RNG state is not restored) and the checkpoint payload with
+        ``"path"`` added.
+
+    Raises:
+        FileNotFoundError: no checkpoint at ``path``.
+        ValueError: the checkpoint is of another kind or holds no ``model_config``.
+    """
+    ckpt = resolve_checkpoint(path, epoch)
+    payload = torch.load(ckpt, map_location=device, weights_only=False)
+    if payload.get("kind") != kind or "model_config" not in payload:
+        raise ValueError(f"{ckpt} is not a {recipe or kind} checkpoint (kind={payload.get('kind')!r})")
+    model = build_fn(payload["model_config"]).to(device)
+    load_checkpoint(ckpt, {"model": model}, restore_rng=False, map_location=device)
+    return model, payload | {"path": str(ckpt)}
