@@ -60,6 +60,7 @@ from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor
 from torchrl.envs.common import _EnvWrapper
 
 from torchrl_skills import keys
+from torchrl_skills.envs._common import apply_shift_knobs, assign_camera_keys, done_spec
 
 __all__ = [
     "MetaWorldWrapper",
@@ -370,23 +371,7 @@ def metaworld_camera_keys(cameras: Sequence[str], image_keys: Mapping[str, Any] 
         >>> metaworld_camera_keys(["corner2"], image_keys={"corner2": "pixels"})
         {'corner2': 'pixels'}
     """
-    image_keys = dict(image_keys or {})
-    unknown = [c for c in image_keys if c not in cameras]
-    if unknown:
-        raise ValueError(f"image_keys names camera(s) {unknown} that are not rendered; cameras={list(cameras)}.")
-    out: dict[str, Any] = {}
-    main = wrist = False
-    for cam in cameras:
-        if cam in _WRIST_CAMERAS and not wrist:
-            key, wrist = keys.WRIST_IMAGE, True
-        elif cam not in _WRIST_CAMERAS and not main:
-            key, main = keys.IMAGE, True
-        else:
-            key = (keys.OBSERVATION, f"{cam}_image")
-        out[cam] = image_keys.get(cam, key)
-    if len(set(out.values())) != len(out):
-        raise ValueError(f"image_keys map two cameras to the same key: {out}.")
-    return out
+    return assign_camera_keys(cameras, image_keys, lambda cam: cam in _WRIST_CAMERAS)
 
 
 def _flag(value: bool) -> torch.Tensor:
@@ -586,13 +571,7 @@ class MetaWorldWrapper(_EnvWrapper):
         self.observation_spec = obs_spec
         self.action_spec = Bounded(low=-1.0, high=1.0, shape=(4,), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            shape=(),
-            device=self.device,
-        )
+        self.done_spec = done_spec(self.device)
 
     def _make_viewer(self, env) -> None:
         import mujoco
@@ -718,10 +697,7 @@ class MetaWorldWrapper(_EnvWrapper):
 
         # the knobs restore the model's original values before drawing new ones (envs/shifts.py)
         model, data = self._env.model, self._env.data
-        if self.camera_shift is not None:
-            self.camera_shift.apply(model, data, self._camera_rng)
-        if self.color_shift is not None:
-            self.color_shift.apply(model, self._color_rng)
+        apply_shift_knobs(self.camera_shift, self.color_shift, model, data, self._camera_rng, self._color_rng)
         mujoco.mj_forward(model, data)
 
     # ------------------------------------------------------------------ reset / step

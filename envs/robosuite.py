@@ -48,6 +48,7 @@ from torchrl.envs.common import _EnvWrapper
 
 from torchrl_skills import keys
 from torchrl_skills.envs import _gl
+from torchrl_skills.envs._common import apply_shift_knobs, assign_camera_keys, done_spec
 from torchrl_skills.envs.shifts import CameraOrbit, ColorRandomizer
 
 __all__ = ["RobosuiteWrapper", "RobosuiteEnv", "camera_keys", "DEFAULT_STATE_KEYS", "DEFAULT_CAMERAS"]
@@ -87,24 +88,7 @@ def camera_keys(cameras: Sequence[str], image_keys: Mapping[str, Any] | None = N
         >>> camera_keys(["frontview"], image_keys={"frontview": "pixels"})
         {'frontview': 'pixels'}
     """
-    image_keys = dict(image_keys or {})
-    unknown = sorted(set(image_keys) - set(cameras))
-    if unknown:
-        raise ValueError(f"image_keys names cameras {unknown} that are not rendered; cameras: {list(cameras)}")
-    out: dict[str, Any] = {}
-    main = wrist = False
-    for cam in cameras:
-        if "eye_in_hand" in cam and not wrist:
-            key, wrist = keys.WRIST_IMAGE, True
-        elif "eye_in_hand" not in cam and not main:
-            key, main = keys.IMAGE, True
-        else:
-            key = (keys.OBSERVATION, f"{cam}_image")
-        out[cam] = image_keys.get(cam, key)
-    values = list(out.values())
-    if len(set(values)) != len(values):
-        raise ValueError(f"two cameras map to the same key: {out}; pass distinct image_keys")
-    return out
+    return assign_camera_keys(cameras, image_keys, lambda cam: "eye_in_hand" in cam)
 
 
 def _default_instruction(task: str) -> str:
@@ -284,15 +268,7 @@ class RobosuiteWrapper(_EnvWrapper):
             device=self.device,
         )
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            {
-                keys.DONE: Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-                keys.TERMINATED: Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-                keys.TRUNCATED: Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            },
-            shape=(),
-            device=self.device,
-        )
+        self.done_spec = done_spec(self.device)
 
     def _registry_spec(self):
         from torchrl_skills.envs.registry import TASKS
@@ -331,13 +307,10 @@ class RobosuiteWrapper(_EnvWrapper):
 
     def _apply_shifts(self) -> bool:
         sim = self._env.sim
-        params: dict[str, Any] = {}
-        if self.camera_shift is not None:
-            params["camera_yaw"], params["camera_pitch"] = self.camera_shift.apply(sim.model._model, sim.data._data, self._shift_rng)
-        if self.color_shift is not None:
-            params["colors"] = self.color_shift.apply(sim.model._model, self._shift_rng)
-        self.shift_params = params
-        return bool(params)
+        self.shift_params = apply_shift_knobs(
+            self.camera_shift, self.color_shift, sim.model._model, sim.data._data, self._shift_rng, self._shift_rng
+        )
+        return bool(self.shift_params)
 
     def render_images(self) -> TensorDictBase:
         """Re-render every camera at the current simulator state (no step), with the env's keys and layout.
