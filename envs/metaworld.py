@@ -780,44 +780,15 @@ class MetaWorldEnv(MetaWorldWrapper):
         *,
         split: str = "MT50",
         benchmark_seed: int | None = 0,
-        cameras: Sequence[str] = ("corner",),
-        image_size: int | tuple[int, int] = 64,
-        image_keys: Mapping[str, Any] | None = None,
-        goal_observable: bool = True,
-        include_previous_frame: bool = False,
-        horizon: int | None = None,
-        terminate_on_success: bool = False,
-        render_quality: str = "fast",
-        camera_shift=None,
-        color_shift=None,
-        language_instruction: str | None = None,
-        task_id: int | None = None,
-        seed: int | None = None,
-        device="cpu",
+        **kwargs,
     ):
+        # the other keyword arguments (cameras ... device) are MetaWorldWrapper's, with its defaults
         _require_metaworld()
         name = _check_task(task, split)
         self.split = split
         self.benchmark_seed = benchmark_seed
         tasks = _make_variations(name, split.startswith("ML"), benchmark_seed)
-        super().__init__(
-            task=name,
-            tasks=tasks,
-            cameras=cameras,
-            image_size=image_size,
-            image_keys=image_keys,
-            goal_observable=goal_observable,
-            include_previous_frame=include_previous_frame,
-            horizon=horizon,
-            terminate_on_success=terminate_on_success,
-            render_quality=render_quality,
-            camera_shift=camera_shift,
-            color_shift=color_shift,
-            language_instruction=language_instruction,
-            task_id=task_id,
-            seed=seed,
-            device=device,
-        )
+        super().__init__(task=name, tasks=tasks, **kwargs)
 
     def _check_kwargs(self, kwargs: dict):
         if "task" not in kwargs:
