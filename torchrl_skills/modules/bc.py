@@ -144,14 +144,10 @@ def make_bc_model(cfg: BCModelConfig | None = None) -> ProbabilisticTensorDictSe
         >>> actor.in_keys
         [('observation', 'state'), 'task_id', ('recurrent_state', 'bc_h'), ('recurrent_state', 'bc_c'), 'is_init']
     """
-    from torchrl_skills.modules.encoders import ObservationEncoder, make_camera_encoder
+    from torchrl_skills.modules.skills import encoder_from_config
 
     cfg = cfg or BCModelConfig()
-    cams = [make_camera_encoder(cfg.camera, out_dim=cfg.camera_dim, norm=cfg.norm) for _ in cfg.image_keys]
-    encoder = ObservationEncoder(
-        cams, image_keys=list(cfg.image_keys), state_dim=cfg.state_dim, object_state_dim=cfg.object_state_dim,
-        task_embedding_dim=cfg.task_embedding_dim, num_tasks=cfg.num_tasks, task_embed_dim=cfg.task_embed_dim,
-    )
+    encoder = encoder_from_config(cfg)
     return make_bc_actor(
         encoder, action_dim=cfg.arm_dim + (1 if cfg.gripper else 0), gripper=cfg.gripper, hidden_size=cfg.lstm_hidden,
         num_layers=cfg.lstm_layers, n_components=cfg.n_components, head_hidden=cfg.head_hidden, min_scale=cfg.min_scale,

@@ -84,6 +84,7 @@ __all__ = [
     "SkillModel",
     "SkillActor",
     "make_skill_model",
+    "encoder_from_config",
     "make_skill_actor",
     "masked_mean",
 ]
@@ -240,7 +241,24 @@ class _CausalGRU(nn.Module):
         return out.reshape(*lead, T, out.shape[-1]), hn.transpose(0, 1).reshape(*lead, *self.hidden_shape)
 
 
-class DiscreteSkillPolicy(nn.Module):
+class _CausalGRUPolicy(nn.Module):
+    """Shared trunk of π^K / π^Z: a causal GRU over ``x [*B, T, in_dim]`` followed by an MLP head."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden_size: int, num_layers: int, head_hidden: Sequence[int]) -> None:
+        super().__init__()
+        self.rnn = _CausalGRU(in_dim, hidden_size, num_layers)
+        self.head = make_mlp(hidden_size, out_dim, head_hidden)
+
+    @property
+    def hidden_shape(self) -> tuple[int, int]:
+        return self.rnn.hidden_shape
+
+    def _trunk(self, x: torch.Tensor, hidden: torch.Tensor | None):
+        h, hn = self.rnn(x, hidden)
+        return self.head(h), hn
+
+
+class DiscreteSkillPolicy(_CausalGRUPolicy):
     """π^K(k_t | s_1:t, l): causal GRU → MLP → skill logits.
 
     Forward: ``x [*B, T, in_dim]``, ``hidden [*B, layers, H]`` or None → ``logits [*B, T, K], hidden``.
@@ -257,21 +275,14 @@ class DiscreteSkillPolicy(nn.Module):
         self, in_dim: int, num_skills: int, *, hidden_size: int = 1024, num_layers: int = 2,
         head_hidden: Sequence[int] = (1024, 1024),
     ) -> None:
-        super().__init__()
-        self.rnn = _CausalGRU(in_dim, hidden_size, num_layers)
-        self.head = make_mlp(hidden_size, num_skills, head_hidden)
+        super().__init__(in_dim, num_skills, hidden_size, num_layers, head_hidden)
         self.num_skills = num_skills
 
-    @property
-    def hidden_shape(self) -> tuple[int, int]:
-        return self.rnn.hidden_shape
-
     def forward(self, x: torch.Tensor, hidden: torch.Tensor | None = None):
-        h, hn = self.rnn(x, hidden)
-        return self.head(h), hn
+        return self._trunk(x, hidden)
 
 
-class ContinuousSkillPolicy(nn.Module):
+class ContinuousSkillPolicy(_CausalGRUPolicy):
     """π^Z(z_t | s_1:t, k_t, l): causal GRU → MLP → (loc, scale) for every skill, ``[*B, T, K, Z]``.
 
     Forward: ``x [*B, T, in_dim]``, ``hidden`` or None → ``loc, scale, hidden``.
@@ -288,18 +299,12 @@ class ContinuousSkillPolicy(nn.Module):
         self, in_dim: int, num_skills: int, param_dim: int, *, hidden_size: int = 1024, num_layers: int = 2,
         head_hidden: Sequence[int] = (1024, 1024), min_scale: float = 1e-3,
     ) -> None:
-        super().__init__()
-        self.rnn = _CausalGRU(in_dim, hidden_size, num_layers)
-        self.head = make_mlp(hidden_size, num_skills * param_dim * 2, head_hidden)
+        super().__init__(in_dim, num_skills * param_dim * 2, hidden_size, num_layers, head_hidden)
         self.num_skills, self.param_dim, self.min_scale = num_skills, param_dim, min_scale
 
-    @property
-    def hidden_shape(self) -> tuple[int, int]:
-        return self.rnn.hidden_shape
-
     def forward(self, x: torch.Tensor, hidden: torch.Tensor | None = None):
-        h, hn = self.rnn(x, hidden)
-        out = self.head(h).unflatten(-1, (self.num_skills, 2 * self.param_dim))
+        out, hn = self._trunk(x, hidden)
+        out = out.unflatten(-1, (self.num_skills, 2 * self.param_dim))
         Z = self.param_dim
         return out[..., :Z], _scale(out[..., Z:], self.min_scale), hn
 
@@ -541,7 +546,49 @@ class VariationalModule(_KeyedModule):
         return tensordict
 
 
-class DiscreteSkillModule(_KeyedModule):
+class _SkillPriorModule(_KeyedModule):
+    """Shared by the π^K / π^Z wrappers: reads ``feature`` (+ a_{t-1}), runs the causal GRU policy over a whole
+    sequence (recurrent mode) or one step (carrying ``hidden`` through ``("next", hidden)``).
+
+    Subclasses name the net's outputs (``_out_names``, fields of their ``_AcceptedKeys``) and where the step mode's
+    length-1 time dim sits in each (``_time_dims``).
+    """
+
+    _out_names: tuple[str, ...] = ()
+    _time_dims: tuple[int, ...] = ()
+
+    def __init__(self, net: _CausalGRUPolicy, *, prev_action_dim: int = 0) -> None:
+        super().__init__()
+        self.net = net
+        self.prev_action_dim = prev_action_dim
+        self._init_keys()
+
+    def _update_keys(self) -> None:
+        k = self._tensor_keys
+        self.in_keys = [k.feature, k.is_init, k.hidden] + ([k.action, k.prev_action] if self.prev_action_dim else [])
+        self.out_keys = [getattr(k, name) for name in self._out_names] + [_next(k.hidden)]
+
+    def hidden_specs(self) -> dict:
+        return {self._tensor_keys.hidden: self.net.hidden_shape}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        k = self._tensor_keys
+        feat = self._get(tensordict, "feature")
+        if _is_sequence_mode():
+            *outs, _ = self.net(self._prior_input(tensordict, feat, True))
+            for name, value in zip(self._out_names, outs):
+                tensordict.set(getattr(k, name), value)
+            return tensordict
+        batch = feat.shape[:-1]
+        h = self._hidden(tensordict, "hidden", batch, self.net.hidden_shape, feat)
+        *outs, hn = self.net(self._prior_input(tensordict, feat, False).unsqueeze(-2), h)
+        for name, dim, value in zip(self._out_names, self._time_dims, outs):
+            tensordict.set(getattr(k, name), value.squeeze(dim))
+        tensordict.set(_next(k.hidden), hn)
+        return tensordict
+
+
+class DiscreteSkillModule(_SkillPriorModule):
     """TensorDict wrapper of π^K (:class:`DiscreteSkillPolicy`), sequence or step mode (see module docstring).
 
     Reads ``feature`` (+ ``is_init``, ``hidden`` in step mode); writes ``logits`` (default ``PRIOR_LOGITS``) and
@@ -573,36 +620,14 @@ class DiscreteSkillModule(_KeyedModule):
         action: object = keys.ACTION
         prev_action: object = PREV_ACTION
 
+    _out_names = ("logits",)
+    _time_dims = (-2,)  # logits [*B, 1, K]
+
     def __init__(self, net: DiscreteSkillPolicy, *, prev_action_dim: int = 0) -> None:
-        super().__init__()
-        self.net = net
-        self.prev_action_dim = prev_action_dim
-        self._init_keys()
-
-    def _update_keys(self) -> None:
-        k = self._tensor_keys
-        self.in_keys = [k.feature, k.is_init, k.hidden] + ([k.action, k.prev_action] if self.prev_action_dim else [])
-        self.out_keys = [k.logits, _next(k.hidden)]
-
-    def hidden_specs(self) -> dict:
-        return {self._tensor_keys.hidden: self.net.hidden_shape}
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        k = self._tensor_keys
-        feat = self._get(tensordict, "feature")
-        if _is_sequence_mode():
-            logits, _ = self.net(self._prior_input(tensordict, feat, True))
-            tensordict.set(k.logits, logits)
-            return tensordict
-        batch = feat.shape[:-1]
-        h = self._hidden(tensordict, "hidden", batch, self.net.hidden_shape, feat)
-        logits, hn = self.net(self._prior_input(tensordict, feat, False).unsqueeze(-2), h)
-        tensordict.set(k.logits, logits.squeeze(-2))
-        tensordict.set(_next(k.hidden), hn)
-        return tensordict
+        super().__init__(net, prev_action_dim=prev_action_dim)
 
 
-class ContinuousSkillModule(_KeyedModule):
+class ContinuousSkillModule(_SkillPriorModule):
     """TensorDict wrapper of π^Z (:class:`ContinuousSkillPolicy`): (loc, scale) for every skill.
 
     Writes ``loc``/``scale`` ``[*B, (T,) K, Z]`` (defaults ``PRIOR_LOC``/``PRIOR_SCALE``); step mode as
@@ -629,35 +654,11 @@ class ContinuousSkillModule(_KeyedModule):
         action: object = keys.ACTION
         prev_action: object = PREV_ACTION
 
+    _out_names = ("loc", "scale")
+    _time_dims = (-3, -3)  # loc / scale [*B, 1, K, Z]
+
     def __init__(self, net: ContinuousSkillPolicy, *, prev_action_dim: int = 0) -> None:
-        super().__init__()
-        self.net = net
-        self.prev_action_dim = prev_action_dim
-        self._init_keys()
-
-    def _update_keys(self) -> None:
-        k = self._tensor_keys
-        self.in_keys = [k.feature, k.is_init, k.hidden] + ([k.action, k.prev_action] if self.prev_action_dim else [])
-        self.out_keys = [k.loc, k.scale, _next(k.hidden)]
-
-    def hidden_specs(self) -> dict:
-        return {self._tensor_keys.hidden: self.net.hidden_shape}
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        k = self._tensor_keys
-        feat = self._get(tensordict, "feature")
-        if _is_sequence_mode():
-            loc, scale, _ = self.net(self._prior_input(tensordict, feat, True))
-            tensordict.set(k.loc, loc)
-            tensordict.set(k.scale, scale)
-            return tensordict
-        batch = feat.shape[:-1]
-        h = self._hidden(tensordict, "hidden", batch, self.net.hidden_shape, feat)
-        loc, scale, hn = self.net(self._prior_input(tensordict, feat, False).unsqueeze(-2), h)
-        tensordict.set(k.loc, loc.squeeze(-3))
-        tensordict.set(k.scale, scale.squeeze(-3))
-        tensordict.set(_next(k.hidden), hn)
-        return tensordict
+        super().__init__(net, prev_action_dim=prev_action_dim)
 
 
 class SelectSkillModule(_KeyedModule):
@@ -990,6 +991,25 @@ class SkillModel(nn.Module):
         return tensordict
 
 
+def encoder_from_config(cfg, *, film_dim: int = 0) -> ObservationEncoder:
+    """The :class:`~torchrl_skills.modules.encoders.ObservationEncoder` of a model config (skill or BC).
+
+    Reads ``image_keys``, ``camera``, ``camera_dim``, ``norm``, ``state_dim``, ``object_state_dim``,
+    ``task_embedding_dim``, ``num_tasks`` and ``task_embed_dim``; one camera encoder per image key, FiLM-ed by a
+    ``film_dim``-d task vector when ``film_dim`` > 0.
+
+    Examples:
+        >>> enc = encoder_from_config(SkillModelConfig(image_keys=(), state_dim=9, num_tasks=3, task_embed_dim=4))
+        >>> enc.feature_dim
+        13
+    """
+    cams = [make_camera_encoder(cfg.camera, out_dim=cfg.camera_dim, norm=cfg.norm, film_dim=film_dim) for _ in cfg.image_keys]
+    return ObservationEncoder(
+        cams, image_keys=list(cfg.image_keys), state_dim=cfg.state_dim, object_state_dim=cfg.object_state_dim,
+        task_embedding_dim=cfg.task_embedding_dim, num_tasks=cfg.num_tasks, task_embed_dim=cfg.task_embed_dim,
+    )
+
+
 def make_skill_model(cfg: SkillModelConfig | None = None) -> SkillModel:
     """Builds a :class:`SkillModel` from a config (default: paper sizes).
 
@@ -1000,12 +1020,7 @@ def make_skill_model(cfg: SkillModelConfig | None = None) -> SkillModel:
         True
     """
     cfg = cfg or SkillModelConfig()
-    film_dim = cfg.task_dim if cfg.film else 0
-    cams = [make_camera_encoder(cfg.camera, out_dim=cfg.camera_dim, norm=cfg.norm, film_dim=film_dim) for _ in cfg.image_keys]
-    encoder = ObservationEncoder(
-        cams, image_keys=list(cfg.image_keys), state_dim=cfg.state_dim, object_state_dim=cfg.object_state_dim,
-        task_embedding_dim=cfg.task_embedding_dim, num_tasks=cfg.num_tasks, task_embed_dim=cfg.task_embed_dim,
-    )
+    encoder = encoder_from_config(cfg, film_dim=cfg.task_dim if cfg.film else 0)
     F_dim = encoder.feature_dim
     q = VariationalModule(VariationalNetwork(
         F_dim + cfg.action_dim, cfg.num_skills, cfg.param_dim, hidden_size=cfg.q_hidden, num_layers=cfg.q_layers,
