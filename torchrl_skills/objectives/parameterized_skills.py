@@ -40,6 +40,18 @@ def _masked(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(mask, x, torch.zeros_like(x))
 
 
+def _standard_noise(noise: torch.Tensor | None, shape: tuple, like: torch.Tensor, stage: str) -> torch.Tensor:
+    """The given reparameterisation noise after a shape check, or fresh N(0, 1) noise of ``shape`` like ``like``."""
+    if noise is None:
+        noise = torch.randn(*shape, device=like.device, dtype=like.dtype)
+    if noise.shape != shape:
+        raise ValueError(
+            f"ParameterizedSkillLoss: noise must have shape {shape} in {stage}, got "
+            f"{tuple(noise.shape)}."
+        )
+    return noise
+
+
 def skill_diagnostics(
     skill: torch.Tensor,
     z_used: torch.Tensor,
@@ -261,24 +273,12 @@ class ParameterizedSkillLoss(LossModule):
             if not self.finetune:
                 set_index = td.get(qk.set_index)
                 n_sets = int(self.variational.net.n_param_sets)
-                if noise is None:
-                    noise = torch.randn(B, n_sets, K, Z, device=q_loc.device, dtype=q_loc.dtype)
-                if noise.shape != (B, n_sets, K, Z):
-                    raise ValueError(
-                        f"ParameterizedSkillLoss: noise must have shape {(B, n_sets, K, Z)} in pretraining, got "
-                        f"{tuple(noise.shape)}."
-                    )
+                noise = _standard_noise(noise, (B, n_sets, K, Z), q_loc, "pretraining")
                 eps = noise.gather(1, set_index[..., None, None].expand(B, T, K, Z))
                 z = q_loc + q_scale * eps
                 w_logits, w_prob = td.get(qk.logits), q_prob
             else:
-                if noise is None:
-                    noise = torch.randn(B, T, K, Z, device=p_loc.device, dtype=p_loc.dtype)
-                if noise.shape != (B, T, K, Z):
-                    raise ValueError(
-                        f"ParameterizedSkillLoss: noise must have shape {(B, T, K, Z)} in finetuning, got "
-                        f"{tuple(noise.shape)}."
-                    )
+                noise = _standard_noise(noise, (B, T, K, Z), p_loc, "finetuning")
                 z = p_loc + p_scale * noise
                 w_logits, w_prob = p_logits, p_logp.exp()
             if self.skill_sampling == "gumbel":
