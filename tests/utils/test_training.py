@@ -5,7 +5,8 @@ from torchrl.envs import ToyVLAEnv, TransformedEnv
 
 from torchrl_skills import keys
 from torchrl_skills.utils.training import (
-    PadObservation, checkpoint_path, fit, resolve_checkpoint, results_from_history, sum_losses,
+    LogConfig, OptimConfig, PadObservation, checkpoint_path, fit, fit_model, load_model_checkpoint, resolve_checkpoint,
+    results_from_history, start_run, sum_losses,
 )
 
 
@@ -95,3 +96,63 @@ def test_open_demos_filters_tasks_and_counts(tmp_path):
         open_demos(DataConfig(root=str(tmp_path / "missing")))
     with pytest.raises(KeyError, match="no task 'task_9'"):
         open_demos(DataConfig(root=str(tmp_path / "d"), tasks=["task_9"]))
+
+
+class _Loader(list):
+    """The part of an EpisodeLoader that fit_model uses."""
+
+    def set_epoch(self, epoch):
+        self.epoch = epoch
+
+
+def test_start_run_seeds_and_saves_config(tmp_path):
+    import dataclasses
+    import json
+
+    @dataclasses.dataclass
+    class Cfg:
+        optim: OptimConfig = dataclasses.field(default_factory=lambda: OptimConfig(seed=7))
+        log: LogConfig = dataclasses.field(default_factory=lambda: LogConfig(run_dir=str(tmp_path / "run")))
+
+    run_dir = start_run(Cfg())
+    a = torch.rand(3)
+    torch.manual_seed(7)
+    assert run_dir == tmp_path / "run"
+    torch.testing.assert_close(a, torch.rand(3))
+    assert json.loads((run_dir / "config.json").read_text())["optim"]["seed"] == 7
+
+
+def test_fit_model_checkpoint_round_trip_and_kind_check(tmp_path):
+    import dataclasses
+
+    @dataclasses.dataclass
+    class NetConfig:
+        width: int = 3
+
+    def build(c):
+        return torch.nn.Linear(NetConfig(**c).width, 1)
+
+    torch.manual_seed(0)
+    model = build({"width": 3})
+
+    class Loss(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = model
+
+        def forward(self, td):
+            return TensorDict({"loss_mse": (self.model(td["x"]) - 1).pow(2).mean()}, [])
+
+    loader = _Loader([TensorDict({"x": torch.randn(4, 3)}, [4])])
+    optim = OptimConfig(epochs=2, lr=0.1, checkpoint_every=1)
+    out = fit_model(Loss(), model, loader, optim, tmp_path, kind="toy", model_config=NetConfig(), desc="toy")
+    assert out["epoch"] == 2 and loader.epoch == 2
+    assert out["ckpt"] == checkpoint_path(tmp_path / "checkpoints", 2)
+    loaded, payload = load_model_checkpoint(tmp_path, "toy", build, epoch=1)
+    assert payload["epoch"] == 1 and payload["model_config"] == {"width": 3}
+    assert payload["path"] == str(checkpoint_path(tmp_path / "checkpoints", 1))
+    latest, _ = load_model_checkpoint(tmp_path, "toy", build)
+    torch.testing.assert_close(latest.weight, model.weight)
+    assert not torch.equal(loaded.weight, model.weight)  # epoch 1 weights, before the second step
+    with pytest.raises(ValueError, match="not a train-toy checkpoint"):
+        load_model_checkpoint(tmp_path, "other", build, recipe="train-toy")
