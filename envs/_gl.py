@@ -176,6 +176,34 @@ def set_fast_render_quality(model, scene=None) -> None:
         scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
 
+def _adopt(obj: Any, cls: type) -> None:
+    """Give ``obj`` the guarded subclass ``cls`` (in place) and track it for :func:`free_all_render_contexts`."""
+    if type(obj) is not cls:
+        obj.__class__ = cls
+        _track(obj)
+
+
+def _free_in_own_context(obj: Any, gl_ctx_attr: str, what: str) -> None:
+    """Free ``obj``'s ``MjrContext`` (``obj.con``) and GL context (``obj.<gl_ctx_attr>``) inside that context.
+
+    Safe to call twice and from ``__del__`` / atexit: never raises (a failure is logged at debug level).
+    """
+    gl_ctx = obj.__dict__.get(gl_ctx_attr)
+    if gl_ctx is None or not getattr(gl_ctx, "_context", None):
+        _untrack(obj)
+        return
+    try:
+        gl_ctx.make_current()
+        con = obj.__dict__.get("con")
+        if con is not None:
+            con.free()
+        gl_ctx.free()
+    except Exception as err:  # noqa: BLE001 - GL teardown must never raise out of __del__/atexit
+        log.debug("freeing a %s render context failed: %r", what, err)
+    finally:
+        _untrack(obj)
+
+
 # --------------------------------------------------------------------------- robosuite
 _robosuite_cls = None
 
@@ -202,18 +230,7 @@ def _robosuite_guarded_class():
             return super().upload_texture(tex_id)
 
         def _guarded_free(self):
-            gl_ctx = self.__dict__.get("gl_ctx")
-            if gl_ctx is None or not getattr(gl_ctx, "_context", None):
-                _untrack(self)
-                return
-            try:
-                gl_ctx.make_current()
-                self.con.free()
-                gl_ctx.free()
-            except Exception as err:  # noqa: BLE001 - GL teardown must never raise out of __del__/atexit
-                log.debug("freeing a robosuite render context failed: %r", err)
-            finally:
-                _untrack(self)
+            _free_in_own_context(self, "gl_ctx", "robosuite")
 
         def __del__(self):
             self._guarded_free()
@@ -238,10 +255,7 @@ def guard_robosuite_context(sim, *, fast: bool = True):
     ctx = getattr(sim, "_render_context_offscreen", None)
     if ctx is None:
         return None
-    cls = _robosuite_guarded_class()
-    if type(ctx) is not cls:
-        ctx.__class__ = cls
-        _track(ctx)
+    _adopt(ctx, _robosuite_guarded_class())
     if fast:
         import mujoco
 
@@ -272,20 +286,7 @@ def _gym_guarded_class():
             return super().render(*args, **kwargs)
 
         def _guarded_free(self):
-            gl_ctx = self.__dict__.get("opengl_context")
-            if gl_ctx is None or not getattr(gl_ctx, "_context", None):
-                _untrack(self)
-                return
-            try:
-                gl_ctx.make_current()
-                con = self.__dict__.get("con")
-                if con is not None:
-                    con.free()
-                gl_ctx.free()
-            except Exception as err:  # noqa: BLE001 - GL teardown must never raise out of __del__/atexit
-                log.debug("freeing a gymnasium render context failed: %r", err)
-            finally:
-                _untrack(self)
+            _free_in_own_context(self, "opengl_context", "gymnasium")
 
         def free(self):
             self._guarded_free()
@@ -314,10 +315,7 @@ def guard_gymnasium_viewer(viewer, *, fast: bool = True):
     Returns:
         the guarded viewer.
     """
-    cls = _gym_guarded_class()
-    if type(viewer) is not cls:
-        viewer.__class__ = cls
-        _track(viewer)
+    _adopt(viewer, _gym_guarded_class())
     if fast:
         import mujoco
 
