@@ -468,16 +468,10 @@ class DemoDataset:
             prefetch=prefetch,
         )
 
-    def episode_loader(
-        self,
-        batch_size: int,
-        *,
-        shuffle: bool = True,
-        seed: int = 0,
-        transform: Transform | None = None,
-        drop_last: bool = False,
-        device: torch.device | str = "cpu",
-    ) -> EpisodeLoader:
-        """Whole episodes, each once per pass, padded to the longest in the batch. See :class:`EpisodeLoader`."""
-        return EpisodeLoader(self, batch_size, shuffle=shuffle, seed=seed, transform=transform,
-                             drop_last=drop_last, device=device)
+    def episode_loader(self, batch_size: int, **kwargs) -> EpisodeLoader:
+        """Whole episodes, each once per pass, padded to the longest in the batch.
+
+        Keyword arguments (``shuffle``, ``seed``, ``transform``, ``drop_last``, ``device``) and their defaults
+        are :class:`EpisodeLoader`'s.
+        """
+        return EpisodeLoader(self, batch_size, **kwargs)
