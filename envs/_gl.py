@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import atexit
 import ctypes.util
+import functools
 import importlib.util
 import logging
 import os
@@ -205,13 +206,9 @@ def _free_in_own_context(obj: Any, gl_ctx_attr: str, what: str) -> None:
 
 
 # --------------------------------------------------------------------------- robosuite
-_robosuite_cls = None
-
-
+@functools.cache
 def _robosuite_guarded_class():
-    global _robosuite_cls
-    if _robosuite_cls is not None:
-        return _robosuite_cls
+    """The guarded subclass, made once (its base class is imported only when first needed)."""
     from robosuite.utils.binding_utils import MjRenderContextOffscreen
 
     class GuardedMjRenderContext(MjRenderContextOffscreen):
@@ -235,8 +232,7 @@ def _robosuite_guarded_class():
         def __del__(self):
             self._guarded_free()
 
-    _robosuite_cls = GuardedMjRenderContext
-    return _robosuite_cls
+    return GuardedMjRenderContext
 
 
 def guard_robosuite_context(sim, *, fast: bool = True):
@@ -269,13 +265,9 @@ def guard_robosuite_context(sim, *, fast: bool = True):
 
 
 # --------------------------------------------------------------------------- gymnasium
-_gym_cls = None
-
-
+@functools.cache
 def _gym_guarded_class():
-    global _gym_cls
-    if _gym_cls is not None:
-        return _gym_cls
+    """The guarded subclass, made once (its base class is imported only when first needed)."""
     from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer
 
     class GuardedOffScreenViewer(OffScreenViewer):
@@ -298,8 +290,7 @@ def _gym_guarded_class():
         def __del__(self):
             self._guarded_free()
 
-    _gym_cls = GuardedOffScreenViewer
-    return _gym_cls
+    return GuardedOffScreenViewer
 
 
 def guard_gymnasium_viewer(viewer, *, fast: bool = True):
