@@ -15,7 +15,25 @@ from torchrl.data import Categorical, Composite
 
 from torchrl_skills import keys
 
-__all__ = ["apply_shift_knobs", "assign_camera_keys", "done_spec"]
+__all__ = ["RENDER_QUALITIES", "apply_shift_knobs", "assign_camera_keys", "check_render_quality", "done_spec"]
+
+#: ``render_quality`` values of both wrappers: ``"fast"`` (MSAA and reflections off) or ``"default"``.
+RENDER_QUALITIES = ("fast", "default")
+
+
+def check_render_quality(render_quality: str) -> str:
+    """Return ``render_quality`` if it is one of :data:`RENDER_QUALITIES`.
+
+    Raises:
+        ValueError: any other value (the valid ones are listed).
+
+    Examples:
+        >>> check_render_quality("fast")
+        'fast'
+    """
+    if render_quality not in RENDER_QUALITIES:
+        raise ValueError(f"render_quality must be one of {list(RENDER_QUALITIES)}, got {render_quality!r}.")
+    return render_quality
 
 
 def assign_camera_keys(

@@ -60,7 +60,13 @@ from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor
 from torchrl.envs.common import _EnvWrapper
 
 from torchrl_skills import keys
-from torchrl_skills.envs._common import apply_shift_knobs, assign_camera_keys, done_spec
+from torchrl_skills.envs._common import (  # noqa: F401 - RENDER_QUALITIES is re-exported
+    RENDER_QUALITIES,
+    apply_shift_knobs,
+    assign_camera_keys,
+    check_render_quality,
+    done_spec,
+)
 
 __all__ = [
     "MetaWorldWrapper",
@@ -80,9 +86,6 @@ _has_metaworld = importlib.util.find_spec("metaworld") is not None
 METAWORLD_SPLITS = ("ML10-train", "ML10-test", "ML45-train", "ML45-test", "MT10", "MT50")
 #: Cameras defined in MetaWorld's Sawyer scene.
 METAWORLD_CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
-#: ``render_quality`` values.
-RENDER_QUALITIES = ("fast", "default")
-
 #: Task text for every v3 env (MetaWorld ships none; written from each task's description).
 _INSTRUCTIONS = {
     "assembly-v3": "pick up the nut and place it onto the peg",
@@ -481,8 +484,7 @@ class MetaWorldWrapper(_EnvWrapper):
             raise ValueError(f"Unknown MetaWorld camera(s) {bad}; valid cameras: {list(METAWORLD_CAMERAS)}.")
         if len(set(cameras)) != len(cameras):
             raise ValueError(f"cameras must not repeat a camera, got {list(cameras)}.")
-        if render_quality not in RENDER_QUALITIES:
-            raise ValueError(f"render_quality must be one of {list(RENDER_QUALITIES)}, got {render_quality!r}.")
+        check_render_quality(render_quality)
         if horizon is not None and int(horizon) < 1:
             raise ValueError(f"horizon must be a positive number of steps, got {horizon!r}.")
         self.cameras = cameras

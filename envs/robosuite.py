@@ -48,7 +48,7 @@ from torchrl.envs.common import _EnvWrapper
 
 from torchrl_skills import keys
 from torchrl_skills.envs import _gl
-from torchrl_skills.envs._common import apply_shift_knobs, assign_camera_keys, done_spec
+from torchrl_skills.envs._common import apply_shift_knobs, assign_camera_keys, check_render_quality, done_spec
 from torchrl_skills.envs.shifts import CameraOrbit, ColorRandomizer
 
 __all__ = ["RobosuiteWrapper", "RobosuiteEnv", "camera_keys", "DEFAULT_STATE_KEYS", "DEFAULT_CAMERAS"]
@@ -60,7 +60,6 @@ _has_robosuite = importlib.util.find_spec("robosuite") is not None
 #: joint positions (7) + gripper qpos (2) for Panda, as LIBERO and DEPS.
 DEFAULT_STATE_KEYS = ("robot0_joint_pos", "robot0_gripper_qpos")
 DEFAULT_CAMERAS = ("agentview", "robot0_eye_in_hand")
-_RENDER_QUALITIES = ("fast", "default")
 
 
 def _import_robosuite():
@@ -148,8 +147,7 @@ class RobosuiteWrapper(_EnvWrapper):
         seed: int | None = None,
         **kwargs,
     ):
-        if render_quality not in _RENDER_QUALITIES:
-            raise ValueError(f"render_quality must be one of {_RENDER_QUALITIES}, got {render_quality!r}")
+        check_render_quality(render_quality)
         if camera_shift is not None and not isinstance(camera_shift, CameraOrbit):
             raise TypeError(f"camera_shift must be a CameraOrbit, got {type(camera_shift).__name__}")
         if color_shift is not None and not isinstance(color_shift, ColorRandomizer):
@@ -444,8 +442,7 @@ class RobosuiteEnv(RobosuiteWrapper):
         if isinstance(cameras, str):
             cameras = (cameras,)
         cameras = tuple(cameras)
-        if render_quality not in _RENDER_QUALITIES:
-            raise ValueError(f"render_quality must be one of {_RENDER_QUALITIES}, got {render_quality!r}")
+        check_render_quality(render_quality)
         env = self._make_robosuite(task, robot, cameras, image_size, hard_reset, dict(env_kwargs or {}), seed)
         super().__init__(
             env,
