@@ -206,14 +206,18 @@ def smoke() -> StudyShiftConfig:
 
 
 def cpu() -> StudyShiftConfig:
-    """A real but small study on a 2-core CPU: 20 videos, 25 demos, β-VAE only, 3 seeds (keep 2), 5 rollouts each."""
+    """A real but small study on a 2-core CPU: 20 videos, 5 and 25 demos, β-VAE only, 2 seeds (keep 1), 8 rollouts.
+
+    These are the settings of the camera and suboptimal-behaviour runs reported in docs/results-shift.md
+    (about 100 s per cell on this 2-core machine under load).
+    """
     return StudyShiftConfig(
         shift="camera", logger="csv", run_dir="runs/study-shift-cpu",
         data=DataConfig(root="runs/data/shift-cpu", num_videos=20, val_demos=5, image_size=64),
-        pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=300, batch_frames=32),
-        bc=BCConfig(demo_counts=[25], hidden=[256] * 4, steps=1000, batch_size=128, finetune_steps=200,
-                    finetune_batch_size=32, num_checkpoints=3, num_seeds=3, keep_seeds=2),
-        eval=EvalConfig(episodes=5),
+        pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=120, batch_frames=16),
+        bc=BCConfig(demo_counts=[5, 25], hidden=[256] * 4, steps=1500, batch_size=128, finetune_steps=150,
+                    finetune_batch_size=16, num_checkpoints=3, num_seeds=2, keep_seeds=1),
+        eval=EvalConfig(episodes=8),
     )
 
 
