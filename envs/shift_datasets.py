@@ -63,7 +63,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import numpy as np
+from torchrl_skills.envs.experts.base import episode_seed
 
 __all__ = [
     "SHIFTS",
@@ -383,22 +383,10 @@ def make_collection_env(spec: CollectionSpec, task: str | None = None, robot: st
 def _make_expert(env, spec: CollectionSpec, seed: int):
     from torchrl_skills.envs.experts import make_expert
 
-    expert = make_expert(env, variation=spec.variation, seed=seed)
-    if spec.noise > 0:
-        if hasattr(expert, "noise"):
-            expert.noise = float(spec.noise)
-        else:  # pragma: no cover - an expert without a noise knob
-            from torchrl_skills.envs.shifts import NoisyPolicy
-
-            expert = NoisyPolicy(expert, spec.noise, seed=seed)
-    return expert
+    return make_expert(env, variation=spec.variation, seed=seed, noise=spec.noise)
 
 
 # ---------------------------------------------------------------------------------------------- data
-def _episode_seed(seed: int, i: int) -> int:
-    return int(np.random.SeedSequence([int(seed), int(i)]).generate_state(1)[0] >> 1)
-
-
 def _write_json(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(obj))
@@ -497,7 +485,7 @@ def collect_dataset(
                 env = make_collection_env(spec, task, robot, seed=seed)
                 envs[(task, robot)] = (env, _make_expert(env, spec, seed))
             env, expert = envs[(task, robot)]
-            ep_seed = _episode_seed(seed, index)
+            ep_seed = episode_seed(seed, index)
             env.set_seed(ep_seed)
             expert.reset(ep_seed)
             td = env.rollout(spec.horizon, expert, break_when_any_done=True)
