@@ -203,7 +203,6 @@ def collect_demos(cfg: CollectConfig, root: Path) -> dict:
         variation=None if cfg.variation == "default" else cfg.variation, seed=cfg.seed, horizon=cfg.horizon,
         object_state_dim=cfg.object_state_dim, resume=True,
     )
-    out = dict(out) if isinstance(out, dict) else {"result": out}
     out["wall_time_s"] = round(time.time() - start, 1)
     return out
 

@@ -15,6 +15,7 @@ Reference:
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -330,9 +331,9 @@ def _run(cfg: StudyShiftConfig) -> dict:
               for mode in cfg.bc.modes for n in cfg.bc.demo_counts]
     max_steps = cfg.eval.max_steps or spec.target.horizon
     eval_env = make_collection_env(spec.target, seed=cfg.eval.seed)
-    bc = study.BCSettings(hidden=tuple(cfg.bc.hidden), steps=cfg.bc.steps, batch_size=cfg.bc.batch_size,
-                          finetune_steps=cfg.bc.finetune_steps, finetune_batch_size=cfg.bc.finetune_batch_size,
-                          lr_probe=cfg.bc.lr_probe, lr_finetune=cfg.bc.lr_finetune, num_checkpoints=cfg.bc.num_checkpoints)
+    # BCConfig holds every BCSettings field (plus the sweep's own), under the same names
+    bc = study.BCSettings(**{f.name: getattr(cfg.bc, f.name) for f in dataclasses.fields(study.BCSettings)})
+    bc.hidden = tuple(bc.hidden)
     ctx = study.StudyContext(demos=demo_steps, val=val, encoders=encoders, make_random_encoder=random_encoder,
                              eval_env=eval_env, bc=bc, num_seeds=cfg.bc.num_seeds, keep_seeds=cfg.bc.keep_seeds,
                              eval_episodes=cfg.eval.episodes, max_steps=max_steps, seed=cfg.seed, eval_seed=cfg.eval.seed)
