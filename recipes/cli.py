@@ -81,7 +81,15 @@ def main(argv=None) -> int:
     if args.show:
         print(json.dumps(config_to_dict(cfg), indent=2))
         return 0
-    metrics = module.main(cfg)
+    try:
+        metrics = module.main(cfg)
+    except (ValueError, KeyError, TypeError, FileNotFoundError) as err:
+        # Bad input (unknown task, malformed dataset, ...): the message says what and how to fix it.
+        if args.verbose:
+            raise
+        msg = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"torchrl-skills {args.job}: error: {msg} (rerun with -v for the traceback)", file=sys.stderr)
+        return 2
     print(json.dumps(metrics, indent=2, default=str))
     return 0
 

@@ -21,3 +21,11 @@ def test_list_runs(capsys):
 def test_overrides_may_follow_options(capsys):
     assert cli.main(["env-tour", "--preset", "smoke", "--show", "log.backend=none"]) == 0
     assert '"backend": "none"' in capsys.readouterr().out
+
+
+def test_bad_input_in_a_job_is_one_clear_line(capsys, tmp_path):
+    rc = cli.main(["collect-demos", "--preset", "smoke", "tasks=[robosuite/Nope]", f"out_dir={tmp_path / 'd'}",
+                   "logger=none"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "unknown task 'robosuite/Nope'" in err and "robosuite/Lift" in err and "Traceback" not in err
