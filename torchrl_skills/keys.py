@@ -47,6 +47,9 @@ EPISODE = "episode"
 STEP = "step_count"
 #: Valid-step mask of ``batch_time`` padded batches (what SliceSampler writes).
 MASK = ("collector", "mask")
+#: Scripted demos only: the expert's phase per step (int64; the names are the dataset metadata's
+#: ``"expert_phases"``), the ground truth that skill segmentations are scored against.
+EXPERT_PHASE = ("expert", "phase")
 
 # --------------------------------------------------------------------- skills
 #: Discrete skill distribution parameters / sample.

@@ -72,7 +72,7 @@ def test_q_params_are_one_per_skill_and_episode_and_ignore_padding():
 
 def test_n_param_sets_split_episode_in_chunks():
     torch.manual_seed(0)
-    q = VariationalNetwork(5, 3, 2, hidden_size=8, num_layers=1, head_hidden=(8,), n_param_sets=2)
+    q = VariationalNetwork(5, 3, 2, hidden_size=8, num_layers=1, head_hidden=(8,), n_param_sets=2, scale="learned")
     x = torch.randn(2, 8, 5)
     mask = torch.arange(8) < torch.tensor([[8], [5]])
     logits, loc, scale, idx = q(x, mask)

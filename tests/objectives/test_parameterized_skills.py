@@ -33,7 +33,8 @@ def _log_gmm(logits, loc, scale, grip, a):
     return torch.logsumexp(torch.stack(terms), 0) + torch.log_softmax(grip, -1)[cls]
 
 
-def _slow_eq4(model, td, noise, *, finetune=False, z_term="kl", norm_on="argmax", w_k=0.1, w_z=0.01, w_n=0.1):
+def _slow_eq4(model, td, noise, *, finetune=False, z_term="mse", norm_on="argmax", z_stat="mean", finetune_z="mean",
+              w_k=0.1, w_z=0.01, w_n=0.1):
     """Eq. 4 one episode, step and skill at a time, on the unpadded episodes."""
     enc, qn, pkn, pzn, pan = model.encoder, model.q.net, model.pi_k.net, model.pi_z.net, model.pi_a.net
     K, Z = model.config.num_skills, model.config.param_dim
@@ -50,10 +51,13 @@ def _slow_eq4(model, td, noise, *, finetune=False, z_term="kl", norm_on="argmax"
             qp = torch.softmax(q_logits[0, t], -1)
             pp = torch.softmax(p_logits[0, t], -1)
             if finetune:
-                z = [p_loc[0, t, k] + p_scale[0, t, k] * noise[b, t, k] for k in range(K)]
+                z = [p_loc[0, t, k] + (p_scale[0, t, k] * noise[b, t, k] if finetune_z == "sample" else 0)
+                     for k in range(K)]
+                z_bar = z
                 w = pp
             else:
                 z = [q_loc[0, t, k] + q_scale[0, t, k] * noise[b, set_idx[0, t], k] for k in range(K)]
+                z_bar = [q_loc[0, t, k] for k in range(K)] if z_stat == "mean" else z
                 w = qp
             a = ep[keys.ACTION][0, t]
             for k in range(K):
@@ -66,12 +70,12 @@ def _slow_eq4(model, td, noise, *, finetune=False, z_term="kl", norm_on="argmax"
                         kl = torch.log(s2 / s1) + (s1**2 + (m1 - m2) ** 2) / (2 * s2**2) - 0.5
                         tot["kl_z"] = tot["kl_z"] + qp[k] * kl
                 else:
-                    target = q_loc[0, t, k] if finetune else z[k]
+                    target = q_loc[0, t, k] if finetune else z_bar[k]
                     tot["kl_z"] = tot["kl_z"] + qp[k].detach() * ((p_loc[0, t, k] - target) ** 2).mean()
             if norm_on == "argmax":
-                tot["norm"] = tot["norm"] + (z[int(w.argmax())] ** 2).sum()
+                tot["norm"] = tot["norm"] + (z_bar[int(w.argmax())] ** 2).sum()
             else:
-                tot["norm"] = tot["norm"] + sum(w[k] * (z[k] ** 2).sum() for k in range(K))
+                tot["norm"] = tot["norm"] + sum(w[k] * (z_bar[k] ** 2).sum() for k in range(K))
     mean = {k: v / n_steps for k, v in tot.items()}
     return {"loss_nll": mean["nll"], "loss_kl_k": w_k * mean["kl_k"], "loss_kl_z": w_z * mean["kl_z"],
             "loss_norm": w_n * mean["norm"]}
@@ -81,10 +85,12 @@ def _slow_eq4(model, td, noise, *, finetune=False, z_term="kl", norm_on="argmax"
     "cfg_kw,loss_kw",
     [
         ({}, {}),
-        ({"n_param_sets": 2}, {"z_term": "mse", "norm_on": "expected"}),
-        ({"subpolicy": "markov", "n_components": 1}, {}),
-        ({}, {"finetune": True, "kl_k_weight": 0.3, "kl_z_weight": 0.2}),
-        ({}, {"finetune": True, "z_term": "mse"}),
+        ({"q_scale": "learned"}, {"z_term": "kl", "z_stat": "sample"}),
+        ({"n_param_sets": 2, "q_scale": "learned"}, {"z_term": "mse", "norm_on": "expected"}),
+        ({"subpolicy": "lstm", "n_components": 2}, {"z_term": "kl"}),
+        ({}, {"finetune": True, "kl_k_weight": 0.3, "kl_z_weight": 0.2, "z_term": "kl"}),
+        ({}, {"finetune": True, "finetune_z": "sample"}),
+        ({}, {"finetune": True}),
     ],
 )
 def test_loss_matches_slow_per_step_per_skill_loop(cfg_kw, loss_kw):
@@ -96,7 +102,7 @@ def test_loss_matches_slow_per_step_per_skill_loop(cfg_kw, loss_kw):
     else:
         noise = torch.randn(2, cfg.n_param_sets, cfg.num_skills, cfg.param_dim)
     out = loss(td, noise=noise)
-    kw = {k: v for k, v in loss_kw.items() if k in ("finetune", "z_term", "norm_on")}
+    kw = {k: v for k, v in loss_kw.items() if k in ("finetune", "z_term", "norm_on", "z_stat", "finetune_z")}
     kw["w_k"], kw["w_z"] = loss_kw.get("kl_k_weight", 0.1), loss_kw.get("kl_z_weight", 0.01)
     ref = _slow_eq4(model, td, noise, **kw)
     for key, value in ref.items():

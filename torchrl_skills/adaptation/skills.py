@@ -16,13 +16,16 @@ from torchrl_skills.objectives.parameterized_skills import ParameterizedSkillLos
 __all__ = ["make_skill_finetune_loss", "skill_finetune_parameters"]
 
 
-def make_skill_finetune_loss(model, *, kl_k_weight: float = 0.0, kl_z_weight: float = 0.0, **kwargs) -> ParameterizedSkillLoss:
+def make_skill_finetune_loss(
+    model, *, kl_k_weight: float = 0.0, kl_z_weight: float = 0.0, norm_weight: float = 0.0, **kwargs
+) -> ParameterizedSkillLoss:
     """The §3.4 finetuning loss for ``model`` (a :class:`~torchrl_skills.modules.skills.SkillModel`).
 
     Keyword Args:
         kl_k_weight (float): weight of KL(q(k) ‖ π^K) while finetuning (DEPS: 0; q is evaluated only if > 0).
         kl_z_weight (float): weight of the z term while finetuning (DEPS: 0).
-        **kwargs: any other keyword argument of :class:`ParameterizedSkillLoss` (e.g. ``norm_weight``).
+        norm_weight (float): the skill-parameter norm penalty while finetuning (DEPS: none, 0).
+        **kwargs: any other keyword argument of :class:`ParameterizedSkillLoss` (e.g. ``finetune_z``).
 
     Examples:
         >>> from torchrl_skills.modules.skills import make_skill_model
@@ -35,7 +38,7 @@ def make_skill_finetune_loss(model, *, kl_k_weight: float = 0.0, kl_z_weight: fl
     if "finetune" in kwargs:
         raise TypeError("make_skill_finetune_loss: finetune is always True here; do not pass it.")
     return ParameterizedSkillLoss.from_model(
-        model, finetune=True, kl_k_weight=kl_k_weight, kl_z_weight=kl_z_weight, **kwargs
+        model, finetune=True, kl_k_weight=kl_k_weight, kl_z_weight=kl_z_weight, norm_weight=norm_weight, **kwargs
     )
 
 

@@ -2,18 +2,24 @@
 
 Per valid step t of a padded ``[B, T]`` demo batch (the mask comes from ``keys.MASK``):
 
-* ``loss_nll``  = − Σ_k w_t(k) · log π^A(a_t | s_1:t, k, z_t(k)), with z_t(k) = loc + scale · ε drawn from q by
-  reparameterisation (one ε per (episode, skill, parameter set)) and w_t = q(k_t) (exact marginal over k;
-  ``skill_sampling="gumbel"`` uses a straight-through Gumbel-softmax sample instead);
+* ``loss_nll``  = − Σ_k w_t(k) · log π^A(a_t | s_t, k, z_t(k)), with z_t(k) = loc + scale · ε drawn from q by
+  reparameterisation (one ε per (episode, skill, parameter set); q's std is 1/100 by default, the reference
+  code's N(0, 1)/100) and w_t = q(k_t) (exact marginal over k; ``skill_sampling="gumbel"`` uses a
+  straight-through Gumbel-softmax sample instead). ``detached_nll_weight`` > 0 adds that weight times the same
+  NLL with sg[w_t] (the reference code's "corrected" term, whose residual network it does not use);
 * ``loss_kl_k`` = ``kl_k_weight`` · KL(q(k_t) ‖ π^K(k_t)) (exact, categorical);
-* ``loss_kl_z`` = ``kl_z_weight`` · Σ_k q(k_t) · KL(q(z | k) ‖ π^Z(z_t | k)) (``z_term="kl"``, Eq. 4), or the
-  reference code's ``z_term="mse"``: Σ_k sg[q(k_t)] · mean_d (π^Z_loc(t, k) − z_t(k))²;
-* ``loss_norm`` = ``norm_weight`` · ‖z_t(k*_t)‖² with k*_t = argmax q(k_t) (``norm_on="argmax"``, DEPS) or
-  Σ_k q(k_t) ‖z_t(k)‖² (``norm_on="expected"``) — the skill-parameter norm penalty of §3.5.
+* ``loss_kl_z`` = ``kl_z_weight`` · the z term: the reference code's ``z_term="mse"`` (default; the Gaussian KL
+  with constant variances): Σ_k sg[q(k_t)] · mean_d (π^Z_loc(t, k) − z̄(k))², or Eq. 4's ``z_term="kl"``:
+  Σ_k q(k_t) · KL(q(z | k) ‖ π^Z(z_t | k));
+* ``loss_norm`` = ``norm_weight`` · ‖z̄(k*_t)‖² with k*_t = argmax q(k_t) (``norm_on="argmax"``, DEPS) or
+  Σ_k q(k_t) ‖z̄(k)‖² (``norm_on="expected"``) — the skill-parameter norm penalty of §3.5.
 
-Every term is a masked mean over the valid steps (the paper sums over t; averaging only rescales the loss).
-With ``finetune=True`` (§3.4) k and z come from π^K / π^Z instead of q (w_t = π^K(k_t), z_t(k) ~ π^Z(t, k));
-q is evaluated without gradient, and only where a KL weight is non-zero (DEPS sets both to 0).
+z̄ is q's mean z (``z_stat="mean"``, the reference code) or the sampled z (``z_stat="sample"``). Every term is a
+masked mean over the valid steps (the reference code divides each sum by the total valid length).
+With ``finetune=True`` (§3.4) k and z come from π^K / π^Z instead of q: w_t = π^K(k_t) and z_t(k) = π^Z's mean
+(``finetune_z="mean"``, the reference code) or a sample of π^Z (``finetune_z="sample"``); q is evaluated
+without gradient, and only where a KL weight is non-zero (DEPS sets both to 0 and has no norm penalty when
+finetuning: see :func:`~torchrl_skills.adaptation.make_skill_finetune_loss`).
 
 Reference:
     Gupta et al., "Learning Parameterized Skills from Demonstrations", NeurIPS 2025, Eq. 4, §3.4–3.5, App. C.1.
@@ -121,8 +127,12 @@ class ParameterizedSkillLoss(LossModule):
         norm_on (str): ``"argmax"`` (z of argmax-q skill, DEPS) or ``"expected"`` (q-weighted).
         skill_sampling (str): ``"marginal"`` (exact Σ_k q(k)·log π^A) or ``"gumbel"`` (straight-through sample).
         gumbel_tau (float): Gumbel-softmax temperature.
-        z_noise_std (float): std of extra Gaussian noise on z in training mode (DEPS: 0.01; paper: 0).
+        z_noise_std (float): std of extra Gaussian noise on z in training mode, on top of q's own std (0; DEPS's
+            1/100 noise is q's fixed std).
+        z_stat (str): which z the z term and the norm penalty read: ``"mean"`` (q's mean, DEPS) or ``"sample"``.
+        detached_nll_weight (float): weight of the extra NLL with detached skill weights (DEPS: 1; default 0).
         finetune (bool): sample (k, z) from π^K/π^Z instead of q; q gets no gradient.
+        finetune_z (str): z while finetuning: ``"mean"`` (π^Z's mean, DEPS) or ``"sample"`` (π^Z sample).
         switch_threshold (float), constant_threshold (float): thresholds of the degenerate-mode flags.
 
     Keys (``set_keys``): ``action`` (``keys.ACTION``) and ``mask`` (``keys.MASK``); they are forwarded to q.
@@ -187,12 +197,15 @@ class ParameterizedSkillLoss(LossModule):
         kl_k_weight: float = 0.1,
         kl_z_weight: float = 0.01,
         norm_weight: float = 0.1,
-        z_term: str = "kl",
+        z_term: str = "mse",
         norm_on: str = "argmax",
         skill_sampling: str = "marginal",
         gumbel_tau: float = 1.0,
         z_noise_std: float = 0.0,
+        z_stat: str = "mean",
+        detached_nll_weight: float = 0.0,
         finetune: bool = False,
+        finetune_z: str = "mean",
         switch_threshold: float = 2.0,
         constant_threshold: float = 0.95,
     ) -> None:
@@ -204,8 +217,12 @@ class ParameterizedSkillLoss(LossModule):
             raise ValueError(
                 f"ParameterizedSkillLoss: skill_sampling must be 'marginal' or 'gumbel', got {skill_sampling!r}."
             )
+        if z_stat not in ("mean", "sample"):
+            raise ValueError(f"ParameterizedSkillLoss: z_stat must be 'mean' or 'sample', got {z_stat!r}.")
+        if finetune_z not in ("mean", "sample"):
+            raise ValueError(f"ParameterizedSkillLoss: finetune_z must be 'mean' or 'sample', got {finetune_z!r}.")
         for name, value in (("kl_k_weight", kl_k_weight), ("kl_z_weight", kl_z_weight), ("norm_weight", norm_weight),
-                            ("z_noise_std", z_noise_std)):
+                            ("z_noise_std", z_noise_std), ("detached_nll_weight", detached_nll_weight)):
             if value < 0:
                 raise ValueError(f"ParameterizedSkillLoss: {name} must be >= 0, got {value}.")
         if gumbel_tau <= 0:
@@ -216,6 +233,7 @@ class ParameterizedSkillLoss(LossModule):
         self.kl_k_weight, self.kl_z_weight, self.norm_weight = float(kl_k_weight), float(kl_z_weight), float(norm_weight)
         self.z_term, self.norm_on, self.skill_sampling = z_term, norm_on, skill_sampling
         self.gumbel_tau, self.z_noise_std, self.finetune = float(gumbel_tau), float(z_noise_std), bool(finetune)
+        self.z_stat, self.finetune_z, self.detached_nll_weight = z_stat, finetune_z, float(detached_nll_weight)
         self.switch_threshold, self.constant_threshold = float(switch_threshold), float(constant_threshold)
         self.reduction = "mean"
 
@@ -276,10 +294,15 @@ class ParameterizedSkillLoss(LossModule):
                 noise = _standard_noise(noise, (B, n_sets, K, Z), q_loc, "pretraining")
                 eps = noise.gather(1, set_index[..., None, None].expand(B, T, K, Z))
                 z = q_loc + q_scale * eps
+                z_bar = q_loc if self.z_stat == "mean" else z
                 w_logits, w_prob = td.get(qk.logits), q_prob
             else:
-                noise = _standard_noise(noise, (B, T, K, Z), p_loc, "finetuning")
-                z = p_loc + p_scale * noise
+                if self.finetune_z == "sample":
+                    noise = _standard_noise(noise, (B, T, K, Z), p_loc, "finetuning")
+                    z = p_loc + p_scale * noise
+                else:
+                    z = p_loc
+                z_bar = z
                 w_logits, w_prob = p_logits, p_logp.exp()
             if self.skill_sampling == "gumbel":
                 weights = F.gumbel_softmax(w_logits, tau=self.gumbel_tau, hard=True)
@@ -293,6 +316,9 @@ class ParameterizedSkillLoss(LossModule):
         dist = GMMGripperDistribution(**{name: td.get(key) for name, key in self.subpolicy.dist_keys().items()})
         logp_a = dist.log_prob(action.unsqueeze(-2).to(z.dtype))  # [B, T, K]
         nll_t = -(weights * logp_a).sum(-1)
+        plain_nll = self._reduce_loss(nll_t, mask=mask).detach()
+        if self.detached_nll_weight > 0:
+            nll_t = nll_t - self.detached_nll_weight * (weights.detach() * logp_a).sum(-1)
 
         out = {}
         out["loss_nll"] = self._reduce_loss(nll_t, mask=mask)
@@ -303,22 +329,22 @@ class ParameterizedSkillLoss(LossModule):
                 kl = (torch.log(p_scale / q_scale) + (q_scale**2 + (q_loc - p_loc) ** 2) / (2 * p_scale**2) - 0.5).sum(-1)
                 kl_z_t = (q_prob * kl).sum(-1)
             else:
-                target = z if not self.finetune else q_loc
+                target = z_bar if not self.finetune else q_loc
                 kl_z_t = (q_prob.detach() * ((p_loc - target) ** 2).mean(-1)).sum(-1)
             kl_k, kl_z = self._reduce_loss(kl_k_t, mask=mask), self._reduce_loss(kl_z_t, mask=mask)
         else:
             kl_k = kl_z = zero
         if self.norm_on == "argmax":
             k_star = w_prob.argmax(-1)
-            z_star = z.gather(-2, k_star[..., None, None].expand(B, T, 1, Z)).squeeze(-2)
+            z_star = z_bar.gather(-2, k_star[..., None, None].expand(B, T, 1, Z)).squeeze(-2)
             norm_t = (z_star**2).sum(-1)
         else:
-            norm_t = (w_prob * (z**2).sum(-1)).sum(-1)
+            norm_t = (w_prob * (z_bar**2).sum(-1)).sum(-1)
         z_norm = self._reduce_loss(norm_t, mask=mask)
         out["loss_kl_k"] = self.kl_k_weight * kl_k
         out["loss_kl_z"] = self.kl_z_weight * kl_z
         out["loss_norm"] = self.norm_weight * z_norm
-        out["nll"], out["kl_k"], out["kl_z"], out["z_norm"] = (t.detach() for t in (out["loss_nll"], kl_k, kl_z, z_norm))
+        out["nll"], out["kl_k"], out["kl_z"], out["z_norm"] = (t.detach() for t in (plain_nll, kl_k, kl_z, z_norm))
 
         with torch.no_grad():
             src_logp = q_logp if need_q else p_logp

@@ -1,0 +1,401 @@
+"""The math of the parameterized-skill model (paper A): q, π^K, π^Z, π^A as plain ``nn.Module``s.
+
+* :class:`VariationalNetwork` — q(k, z | τ, l): a bidirectional GRU over ``[feature; action]`` (the feature
+  already holds the task). Per-step skill logits ``[*B, T, K]``; for every skill the continuous parameter is
+  a *masked mean over the valid steps* of a per-step head, i.e. one z per (skill, episode). Its std is the
+  constant 1/100 by default (the reference code adds N(0, 1)/100 to q's mean z) or learned. With
+  ``n_param_sets = n > 1`` the valid steps of each episode are split into ``n`` contiguous chunks of (almost)
+  equal length; chunk ``j`` gets its own masked mean and step ``t`` of an episode of length ``L`` uses set
+  ``floor(t * n / L)``. Outputs are given per step (``[*B, T, K, Z]``, equal within a set) plus the set index.
+* :class:`DiscreteSkillPolicy` — π^K(k_t | s_1:t, l): causal GRU → MLP → logits ``[*B, T, K]``.
+* :class:`ContinuousSkillPolicy` — π^Z(z_t | s_1:t, k_t, l): causal GRU → MLP → (loc, scale) ``[*B, T, K, Z]``
+  (indexed by k afterwards). Both can feed the task embedding after the GRU (``late_dim``) as DEPS does.
+* :class:`Subpolicy` — π^A(a_t | s_t, k_t, z_t) on the *compressed* observation only (the proprio); it never
+  sees pixels or the task. Default: DEPS's Markov compressed form; the paper's LSTM form is an option.
+
+Reference:
+    Gupta et al., "Learning Parameterized Skills from Demonstrations", NeurIPS 2025, §3.5 and Appendix C.1;
+    reference code guptbot/DEPS (``networks/networks.py``).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
+
+from torchrl_skills.modules.heads import GMMGripperHead, make_mlp
+
+__all__ = [
+    "masked_mean", "VariationalNetwork", "DiscreteSkillPolicy", "ContinuousSkillPolicy", "Subpolicy",
+]
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim: int | Sequence[int]) -> torch.Tensor:
+    """Mean of ``x`` over ``dim`` counting only entries where ``mask`` (broadcast to ``x``) is True.
+
+    Masked entries are *selected out* (not multiplied by 0), so they may hold non-finite values.
+
+    Examples:
+        >>> import torch
+        >>> masked_mean(torch.tensor([[1., 3., 100.]]), torch.tensor([[True, True, False]]), -1)
+        tensor([2.])
+    """
+    if mask is None:
+        return x.mean(dim)
+    m = mask
+    while m.ndim < x.ndim:
+        m = m.unsqueeze(-1)
+    m = m.expand_as(x)
+    num = torch.where(m, x, torch.zeros_like(x)).sum(dim)
+    return num / m.to(x.dtype).sum(dim).clamp_min(1.0)
+
+
+def _scale(raw: torch.Tensor, min_scale: float) -> torch.Tensor:
+    return F.softplus(raw) + min_scale
+
+
+# ------------------------------------------------------------------- networks
+class VariationalNetwork(nn.Module):
+    """q(k, z | τ, l): bidirectional GRU, per-step skill logits, per-(skill, episode[, set]) parameters.
+
+    Args:
+        in_dim (int): size of ``[feature; action]``.
+        num_skills (int): K.
+        param_dim (int): Z.
+
+    Keyword Args:
+        hidden_size (int): GRU width per direction (paper: 1024).
+        num_layers (int): GRU layers (paper: 2).
+        head_hidden (sequence of int): hidden sizes of both heads (paper: 1024, 1024).
+        n_param_sets (int): parameter sets per skill and episode (see the module docstring).
+        min_scale (float): floor on the posterior std (``scale="learned"``).
+        scale (str): ``"fixed"`` (DEPS: q emits a mean z and the std is the constant ``fixed_scale``, i.e. the
+            reference code's z + N(0, 1)/100) or ``"learned"`` (a per-(skill, episode) std from a head).
+        fixed_scale (float): the std with ``scale="fixed"`` (DEPS: 1/100).
+
+    Forward:
+        ``x [*B, T, in_dim]``, ``mask [*B, T]`` (bool, valid steps first; None = all valid) →
+        ``logits [*B, T, K], loc [*B, T, K, Z], scale [*B, T, K, Z], set_index [*B, T]``.
+
+    Examples:
+        >>> import torch
+        >>> q = VariationalNetwork(5, 4, 2, hidden_size=8, num_layers=1, head_hidden=(8,))
+        >>> logits, loc, scale, idx = q(torch.zeros(3, 6, 5), torch.ones(3, 6, dtype=torch.bool))
+        >>> logits.shape, loc.shape, idx.dtype
+        (torch.Size([3, 6, 4]), torch.Size([3, 6, 4, 2]), torch.int64)
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        num_skills: int,
+        param_dim: int,
+        *,
+        hidden_size: int = 1024,
+        num_layers: int = 2,
+        head_hidden: Sequence[int] = (1024, 1024),
+        n_param_sets: int = 1,
+        min_scale: float = 1e-3,
+        scale: str = "fixed",
+        fixed_scale: float = 0.01,
+    ) -> None:
+        super().__init__()
+        if n_param_sets < 1:
+            raise ValueError(f"VariationalNetwork: n_param_sets must be >= 1, got {n_param_sets}.")
+        if scale not in ("fixed", "learned"):
+            raise ValueError(f"VariationalNetwork: scale must be 'fixed' or 'learned', got {scale!r}.")
+        if scale == "fixed" and not fixed_scale > 0:
+            raise ValueError(f"VariationalNetwork: fixed_scale must be > 0, got {fixed_scale}.")
+        self.num_skills, self.param_dim, self.n_param_sets, self.min_scale = num_skills, param_dim, n_param_sets, min_scale
+        self.scale_mode, self.fixed_scale = scale, float(fixed_scale)
+        self.gru = nn.GRU(in_dim, hidden_size, num_layers, batch_first=True, bidirectional=True)
+        self.logits_head = make_mlp(2 * hidden_size, num_skills, head_hidden)
+        self._raw_per_skill = param_dim * (2 if scale == "learned" else 1)
+        self.param_head = make_mlp(2 * hidden_size, num_skills * self._raw_per_skill, head_hidden)
+
+    @staticmethod
+    def lengths_from_mask(mask: torch.Tensor) -> torch.Tensor:
+        """Valid lengths of right-padded rows; raises if a row has a valid step after a padded one."""
+        lengths = mask.sum(-1)
+        ar = torch.arange(mask.shape[-1], device=mask.device)
+        if not torch.equal(ar < lengths.unsqueeze(-1), mask):
+            raise ValueError(
+                "VariationalNetwork: the mask must mark a prefix of each row (valid steps first, then padding), "
+                "as SliceSampler(strict_length=False, output_layout='batch_time') writes it."
+            )
+        return lengths
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None):
+        lead, (T, D_in) = x.shape[:-2], x.shape[-2:]
+        xf = x.reshape(-1, T, D_in)
+        N = xf.shape[0]
+        if mask is None:
+            mf = torch.ones(N, T, dtype=torch.bool, device=x.device)
+        else:
+            mf = mask.reshape(N, T).bool()
+        lengths = self.lengths_from_mask(mf)
+        packed = pack_padded_sequence(xf, lengths.clamp_min(1).cpu(), batch_first=True, enforce_sorted=False)
+        out, _ = self.gru(packed)
+        h, _ = pad_packed_sequence(out, batch_first=True, total_length=T)
+        K, Z, n, R = self.num_skills, self.param_dim, self.n_param_sets, self._raw_per_skill
+        logits = self.logits_head(h)
+        raw = self.param_head(h).unflatten(-1, (K, R))  # [N, T, K, R]: loc (and raw scale)
+        ar = torch.arange(T, device=x.device)
+        set_index = torch.div(ar.unsqueeze(0) * n, lengths.clamp_min(1).unsqueeze(-1), rounding_mode="floor")
+        set_index = set_index.clamp_max(n - 1)
+        onehot = F.one_hot(set_index, n).to(raw.dtype) * mf.unsqueeze(-1).to(raw.dtype)  # [N, T, n]
+        counts = onehot.sum(1).clamp_min(1.0)  # [N, n]
+        raw_valid = torch.where(mf[..., None, None], raw, torch.zeros_like(raw))
+        set_raw = torch.einsum("btn,btkd->bnkd", onehot, raw_valid) / counts[..., None, None]  # [N, n, K, R]
+        step_raw = set_raw.gather(1, set_index[..., None, None].expand(N, T, K, R))
+        loc = step_raw[..., :Z]
+        if self.scale_mode == "learned":
+            scale = _scale(step_raw[..., Z:], self.min_scale)
+        else:
+            scale = torch.full_like(loc, self.fixed_scale)
+        return (
+            logits.reshape(*lead, T, K),
+            loc.reshape(*lead, T, K, Z),
+            scale.reshape(*lead, T, K, Z),
+            set_index.reshape(*lead, T),
+        )
+
+
+class _CausalGRU(nn.Module):
+    def __init__(self, in_dim: int, hidden_size: int, num_layers: int) -> None:
+        super().__init__()
+        self.gru = nn.GRU(in_dim, hidden_size, num_layers, batch_first=True)
+        self.hidden_shape = (num_layers, hidden_size)
+
+    def forward(self, x: torch.Tensor, hidden: torch.Tensor | None = None):
+        lead, (T, D_in) = x.shape[:-2], x.shape[-2:]
+        xf = x.reshape(-1, T, D_in)
+        h0 = None if hidden is None else hidden.reshape(-1, *self.hidden_shape).transpose(0, 1).contiguous()
+        out, hn = self.gru(xf, h0)
+        return out.reshape(*lead, T, out.shape[-1]), hn.transpose(0, 1).reshape(*lead, *self.hidden_shape)
+
+
+class _CausalGRUPolicy(nn.Module):
+    """Shared trunk of π^K / π^Z: a causal GRU over ``x [*B, T, in_dim]`` followed by an MLP head.
+
+    With ``late_dim > 0`` the last ``late_dim`` input features (the task embedding) skip the GRU and are
+    concatenated to its output before the head, as the reference code (DEPS) feeds the language embedding.
+    """
+
+    def __init__(
+        self, in_dim: int, out_dim: int, hidden_size: int, num_layers: int, head_hidden: Sequence[int], late_dim: int = 0,
+    ) -> None:
+        super().__init__()
+        if not 0 <= late_dim < in_dim:
+            raise ValueError(f"{type(self).__name__}: late_dim must be in [0, in_dim={in_dim}), got {late_dim}.")
+        self.late_dim = late_dim
+        self.rnn = _CausalGRU(in_dim - late_dim, hidden_size, num_layers)
+        self.head = make_mlp(hidden_size + late_dim, out_dim, head_hidden)
+
+    @property
+    def hidden_shape(self) -> tuple[int, int]:
+        return self.rnn.hidden_shape
+
+    def _trunk(self, x: torch.Tensor, hidden: torch.Tensor | None):
+        if not self.late_dim:
+            h, hn = self.rnn(x, hidden)
+            return self.head(h), hn
+        h, hn = self.rnn(x[..., : -self.late_dim], hidden)
+        return self.head(torch.cat([h, x[..., -self.late_dim:]], -1)), hn
+
+
+class DiscreteSkillPolicy(_CausalGRUPolicy):
+    """π^K(k_t | s_1:t, l): causal GRU → MLP → skill logits.
+
+    Forward: ``x [*B, T, in_dim]``, ``hidden [*B, layers, H]`` or None → ``logits [*B, T, K], hidden``.
+
+    Examples:
+        >>> import torch
+        >>> pik = DiscreteSkillPolicy(5, 4, hidden_size=8, num_layers=2, head_hidden=(8,))
+        >>> logits, h = pik(torch.zeros(3, 6, 5))
+        >>> logits.shape, h.shape
+        (torch.Size([3, 6, 4]), torch.Size([3, 2, 8]))
+    """
+
+    def __init__(
+        self, in_dim: int, num_skills: int, *, hidden_size: int = 1024, num_layers: int = 2,
+        head_hidden: Sequence[int] = (1024, 1024), late_dim: int = 0,
+    ) -> None:
+        super().__init__(in_dim, num_skills, hidden_size, num_layers, head_hidden, late_dim)
+        self.num_skills = num_skills
+
+    def forward(self, x: torch.Tensor, hidden: torch.Tensor | None = None):
+        return self._trunk(x, hidden)
+
+
+class ContinuousSkillPolicy(_CausalGRUPolicy):
+    """π^Z(z_t | s_1:t, k_t, l): causal GRU → MLP → (loc, scale) for every skill, ``[*B, T, K, Z]``.
+
+    Forward: ``x [*B, T, in_dim]``, ``hidden`` or None → ``loc, scale, hidden``.
+
+    Examples:
+        >>> import torch
+        >>> piz = ContinuousSkillPolicy(5, 4, 2, hidden_size=8, num_layers=1, head_hidden=(8,))
+        >>> loc, scale, h = piz(torch.zeros(3, 6, 5))
+        >>> loc.shape, h.shape
+        (torch.Size([3, 6, 4, 2]), torch.Size([3, 1, 8]))
+    """
+
+    def __init__(
+        self, in_dim: int, num_skills: int, param_dim: int, *, hidden_size: int = 1024, num_layers: int = 2,
+        head_hidden: Sequence[int] = (1024, 1024), min_scale: float = 1e-3, late_dim: int = 0,
+    ) -> None:
+        super().__init__(in_dim, num_skills * param_dim * 2, hidden_size, num_layers, head_hidden, late_dim)
+        self.num_skills, self.param_dim, self.min_scale = num_skills, param_dim, min_scale
+
+    def forward(self, x: torch.Tensor, hidden: torch.Tensor | None = None):
+        out, hn = self._trunk(x, hidden)
+        out = out.unflatten(-1, (self.num_skills, 2 * self.param_dim))
+        Z = self.param_dim
+        return out[..., :Z], _scale(out[..., Z:], self.min_scale), hn
+
+
+class Subpolicy(nn.Module):
+    """π^A(a_t | s_1:t, k_t, z_t) on the compressed observation only.
+
+    ``variant="markov"`` (default; the reference code's compressed subpolicy, DEPS
+    ``StochasticLowLevelPolicyNetworkWithCompression``): a 2-layer MLP maps z to the weights
+    ``W(z) [markov_dim, S + 1]`` (``markov_w_hidden`` wide, ReLU; 0 = one Linear), the compressed state is
+    ``c = tanh(W(z) · [s; 1])`` (DEPS: 1-d), and the head reads ``[c; z]`` (``markov_head_input="c"`` reads c
+    only): a tanh MLP of ``compression_hidden`` (DEPS: 1024, 1024; no activation after its last layer), then the
+    GMM + gripper head with ``mlp_hidden`` ReLU layers (DEPS: 1024, 1024). π^A has no memory, so it cannot infer
+    the phase of a demo from the proprio history: the skill (through z) must tell it what to do.
+
+    ``variant="lstm"`` (the paper's text, §3.5): an LSTM over the proprio, z (and optionally a skill-index
+    embedding) concatenated to its output, then the GMM + gripper head. On scripted demos the LSTM can read the
+    phase from the history and ignore z (degenerate mode (ii) of §3.5; measured in docs/skills-model.md).
+
+    Args:
+        state_dim (int): compressed observation size (proprio; 9 in LIBERO).
+        param_dim (int): Z.
+
+    Keyword Args:
+        variant (str): ``"markov"`` (DEPS) or ``"lstm"`` (paper).
+        num_skills (int): K (only used by the optional skill embedding).
+        skill_embed_dim (int): if > 0, a learned embedding of k is concatenated to the head input.
+        lstm_hidden (int): LSTM width (paper: 1024; one layer).
+        markov_dim (int): size of the compressed state c (DEPS: 1).
+        markov_w_hidden (int): hidden width of the z → W(z) MLP (DEPS: 128; 0 = a single Linear).
+        markov_head_input (str): ``"c_z"`` (DEPS: the head sees [c; z]) or ``"c"`` (c only).
+        compression_hidden (sequence of int): the tanh MLP over [c; z] before the GMM head (DEPS: 1024, 1024;
+            empty = none). Unused by the LSTM variant.
+        mlp_hidden (sequence of int): GMM head hidden layers (paper / DEPS: 1024, 1024).
+        tanh_loc (bool): squash the GMM means with tanh (LIBERO's / DEPS's GMM head does).
+        arm_dim, n_components, gripper, min_scale: see :class:`~torchrl_skills.modules.heads.GMMGripperHead`.
+
+    Forward:
+        ``state [*B, T, S]``, ``z [*B, T, Z]`` or ``[*B, T, K, Z]`` (one z per skill, e.g. to marginalise k),
+        ``skill`` int64 ``[*B, T]`` / ``[*B, T, K]`` (only with ``skill_embed_dim > 0``), ``hidden = (h, c)`` or
+        None → ``(logits, loc, scale, gripper_logits), hidden``; head outputs get the extra K dim when z has it.
+        :meth:`compress` gives the Markov variant's c alone.
+
+    Examples:
+        >>> import torch
+        >>> pia = Subpolicy(9, 2, markov_w_hidden=8, compression_hidden=(8, 8), mlp_hidden=(8,), n_components=1)
+        >>> (logits, loc, scale, grip), hidden = pia(torch.zeros(2, 5, 9), torch.zeros(2, 5, 4, 2))
+        >>> loc.shape, grip.shape, hidden, pia.compress(torch.zeros(2, 5, 9), torch.zeros(2, 5, 2)).shape
+        (torch.Size([2, 5, 4, 1, 6]), torch.Size([2, 5, 4, 2]), None, torch.Size([2, 5, 1]))
+        >>> lstm = Subpolicy(9, 2, variant="lstm", lstm_hidden=8, mlp_hidden=(8,), n_components=3)
+        >>> (logits, loc, scale, grip), (h, c) = lstm(torch.zeros(2, 5, 9), torch.zeros(2, 5, 4, 2))
+        >>> logits.shape, h.shape
+        (torch.Size([2, 5, 4, 3]), torch.Size([2, 1, 8]))
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        param_dim: int,
+        *,
+        variant: str = "markov",
+        num_skills: int = 10,
+        skill_embed_dim: int = 0,
+        lstm_hidden: int = 1024,
+        markov_dim: int = 1,
+        markov_w_hidden: int = 128,
+        markov_head_input: str = "c_z",
+        compression_hidden: Sequence[int] = (1024, 1024),
+        mlp_hidden: Sequence[int] = (1024, 1024),
+        tanh_loc: bool = False,
+        arm_dim: int = 6,
+        n_components: int = 1,
+        gripper: bool = True,
+        min_scale: float = 1e-4,
+    ) -> None:
+        super().__init__()
+        if variant not in ("lstm", "markov"):
+            raise ValueError(f"Subpolicy: variant must be 'lstm' or 'markov', got {variant!r}.")
+        if markov_head_input not in ("c_z", "c"):
+            raise ValueError(f"Subpolicy: markov_head_input must be 'c_z' or 'c', got {markov_head_input!r}.")
+        self.variant, self.state_dim, self.param_dim = variant, state_dim, param_dim
+        self.markov_head_input = markov_head_input
+        self.skill_embed = nn.Embedding(num_skills, skill_embed_dim) if skill_embed_dim > 0 else None
+        self.compression = None
+        if variant == "lstm":
+            self.lstm = nn.LSTM(state_dim, lstm_hidden, 1, batch_first=True)
+            self.hidden_shape = (1, lstm_hidden)
+            head_in = lstm_hidden + param_dim + skill_embed_dim
+        else:
+            self.markov_dim = markov_dim
+            w_out = markov_dim * (state_dim + 1)
+            self.w = make_mlp(param_dim, w_out, (markov_w_hidden,) if markov_w_hidden > 0 else ())
+            self.hidden_shape = None
+            head_in = markov_dim + (param_dim if markov_head_input == "c_z" else 0) + skill_embed_dim
+            compression_hidden = tuple(int(h) for h in compression_hidden)
+            if compression_hidden:
+                self.compression = make_mlp(head_in, compression_hidden[-1], compression_hidden[:-1], activation=nn.Tanh)
+                if len(compression_hidden) == 1:  # one layer: keep DEPS's tanh after the first layer
+                    self.compression = nn.Sequential(*self.compression, nn.Tanh())
+                head_in = compression_hidden[-1]
+        self.head = GMMGripperHead(
+            head_in, arm_dim=arm_dim, n_components=n_components, hidden=mlp_hidden, gripper=gripper,
+            min_scale=min_scale, tanh_loc=tanh_loc,
+        )
+
+    @property
+    def recurrent(self) -> bool:
+        return self.variant == "lstm"
+
+    def compress(self, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The Markov variant's compressed state ``c = tanh(W(z)·[s; 1])``, ``[..., markov_dim]``.
+
+        ``z`` is ``[..., Z]`` aligned with ``state [..., S]``, or ``[..., K, Z]`` (then c gets the K dim).
+        """
+        if self.variant != "markov":
+            raise ValueError("Subpolicy.compress: only the 'markov' variant has a compressed state.")
+        s = state.unsqueeze(-2) if z.ndim == state.ndim + 1 else state
+        s1 = torch.cat([s, torch.ones_like(s[..., :1])], -1)  # [..., S+1]
+        w = self.w(z).unflatten(-1, (self.markov_dim, self.state_dim + 1))
+        return torch.tanh((w * s1.unsqueeze(-2)).sum(-1))
+
+    def forward(self, state: torch.Tensor, z: torch.Tensor, skill: torch.Tensor | None = None, hidden=None):
+        per_skill = z.ndim == state.ndim + 1
+        new_hidden = None
+        if self.variant == "lstm":
+            lead, (T, S) = state.shape[:-2], state.shape[-2:]
+            h0 = None
+            if hidden is not None:
+                h0 = tuple(t.reshape(-1, *self.hidden_shape).transpose(0, 1).contiguous() for t in hidden)
+            out, (hn, cn) = self.lstm(state.reshape(-1, T, S), h0)
+            out = out.reshape(*lead, T, out.shape[-1])
+            new_hidden = tuple(t.transpose(0, 1).reshape(*lead, *self.hidden_shape) for t in (hn, cn))
+            if per_skill:
+                out = out.unsqueeze(-2).expand(*z.shape[:-1], out.shape[-1])
+            feat = torch.cat([out, z], -1)
+        else:
+            c = self.compress(state, z)
+            feat = torch.cat([c, z], -1) if self.markov_head_input == "c_z" else c
+        if self.skill_embed is not None:
+            if skill is None:
+                raise ValueError("Subpolicy: built with skill_embed_dim > 0 but no skill index was passed.")
+            feat = torch.cat([feat, self.skill_embed(skill.long()).expand(*feat.shape[:-1], -1)], -1)
+        if self.compression is not None:
+            feat = self.compression(feat)
+        return self.head(feat), new_hidden
