@@ -18,3 +18,14 @@ __all__ += [
 from torchrl_skills.evaluation.selection import SeedSelection, mean_stderr, select_checkpoint, select_seeds  # noqa: E402
 
 __all__ += ["SeedSelection", "mean_stderr", "select_checkpoint", "select_seeds"]
+# --- paper A: skill mechanism, segmentation against expert phases, Table-1 statistics ---
+from torchrl_skills.evaluation.mechanism import skill_mechanism  # noqa: E402
+from torchrl_skills.evaluation.segmentation import (  # noqa: E402
+    boundaries, boundary_f1, normalized_mutual_information, random_baseline, random_segmentation, score_segmentation,
+)
+from torchrl_skills.evaluation.stats import bootstrap_ci, paired_test, table1_bootstrap, wilson_interval  # noqa: E402
+
+__all__ += [
+    "skill_mechanism", "boundaries", "boundary_f1", "normalized_mutual_information", "random_baseline",
+    "random_segmentation", "score_segmentation", "bootstrap_ci", "paired_test", "table1_bootstrap", "wilson_interval",
+]

@@ -105,6 +105,8 @@ def plot_skill_segmentation(
     titles: Sequence[str] | None = None,
     num_skills: int | None = None,
     max_frames: int = 6,
+    phases: Sequence[Sequence[int]] | None = None,
+    phase_names: Sequence[str] | Mapping[int, str] | None = None,
 ) -> Path:
     """Figure 2: one coloured band of skill indices over time per demo, optionally with change-point frames.
 
@@ -118,25 +120,54 @@ def plot_skill_segmentation(
         titles: per demo, a title (e.g. the task name).
         num_skills: K, so colours are stable across figures (default: largest index + 1).
         max_frames: most frames drawn per demo.
+        phases: per demo, the ground-truth phase at each step (e.g. the scripted expert's reach / grasp / lift),
+            as long as its skill sequence; drawn as a thin strip along the bottom of the skill band, in a separate
+            palette with a legend, so the figure shows the skills above the ground truth.
+        phase_names: names of the phases for the legend, indexed by phase integer (a sequence, or a mapping
+            ``{phase: name}``); without it the legend says ``phase <i>``.
 
     Returns:
         The written path.
 
     Raises:
-        ValueError: no sequences, or ``frames`` / ``titles`` of another length.
+        ValueError: no sequences, ``frames`` / ``titles`` / ``phases`` of another length, or a demo whose phases
+            are not as long as its skills.
+
+    Examples:
+        >>> import tempfile, os
+        >>> p = plot_skill_segmentation([[0, 0, 2, 2, 1]], os.path.join(tempfile.mkdtemp(), "seg.png"),
+        ...                             phases=[[0, 0, 1, 1, 2]], phase_names=["reach", "grasp", "lift"])
+        >>> p.suffix
+        '.png'
     """
     seqs = [np.asarray(s.tolist() if hasattr(s, "tolist") else s, dtype=np.int64) for s in sequences]
     if not seqs:
         raise ValueError("plot_skill_segmentation needs at least one sequence")
-    for name, other in (("frames", frames), ("titles", titles)):
+    for name, other in (("frames", frames), ("titles", titles), ("phases", phases)):
         if other is not None and len(other) != len(seqs):
             raise ValueError(f"plot_skill_segmentation: {len(seqs)} sequences but {len(other)} {name}")
+    phase_seqs = None
+    if phases is not None:
+        phase_seqs = [np.asarray(p.tolist() if hasattr(p, "tolist") else p, dtype=np.int64) for p in phases]
+        for i, (s, p) in enumerate(zip(seqs, phase_seqs)):
+            if p.shape != s.shape:
+                got = f"{p.size} phases" if p.ndim == 1 else f"phases of shape {p.shape}"
+                raise ValueError(
+                    f"plot_skill_segmentation: episode {i} has {s.size} skill steps but {got}; "
+                    "pass one phase per skill step"
+                )
     k = num_skills if num_skills is not None else int(max(s.max() for s in seqs if s.size)) + 1
     plt = _pyplot()
+    from matplotlib.patches import Patch
+
+    max_phase = max((int(p.max()) for p in phase_seqs if p.size), default=0) if phase_seqs is not None else 0
+    phase_cmap = plt.get_cmap("Set2" if max_phase < 8 else "tab20b")  # a palette unlike the skills' tab10/tab20
     cmap = plt.get_cmap("tab20" if k > 10 else "tab10")
     with_frames = frames is not None
+    with_phases = phase_seqs is not None
     rows = len(seqs) * (2 if with_frames else 1)
-    ratios = ([2.2, 0.8] if with_frames else [0.8]) * len(seqs)
+    band = 1.0 if with_phases else 0.8  # with phases, the band axes holds the skill strip above a phase strip
+    ratios = ([2.2, band] if with_frames else [band]) * len(seqs)
     fig, axes = plt.subplots(rows, 1, figsize=(8, sum(ratios) * 1.2 + 0.6 * len(seqs)),
                              gridspec_kw={"height_ratios": ratios}, squeeze=False)
     axes = axes[:, 0]
@@ -145,14 +176,17 @@ def plot_skill_segmentation(
     for i, seq in enumerate(seqs):
         band_ax = axes[2 * i + 1] if with_frames else axes[i]
         runs = skill_segments(seq)
+        skill_bottom = _PHASE_TOP + 0.06 if with_phases else 0.0
         for skill, start, end in runs:
-            band_ax.axvspan(start, end, color=cmap(skill % cmap.N), lw=0)
-            band_ax.text((start + end) / 2, 0.5, str(skill), ha="center", va="center", fontsize=8)
+            band_ax.axvspan(start, end, ymin=skill_bottom, color=cmap(skill % cmap.N), lw=0)
+            band_ax.text((start + end) / 2, (1 + skill_bottom) / 2, str(skill), ha="center", va="center", fontsize=8)
         band_ax.set_xlim(0, len(seq))
         band_ax.set_ylim(0, 1)
         band_ax.set_yticks([])
         band_ax.set_xlabel("step", fontsize=7)
         band_ax.tick_params(labelsize=7)
+        if with_phases:
+            _draw_phase_strip(band_ax, phase_seqs[i], phase_cmap, skill_bottom)
         title = titles[i] if titles is not None else f"demo {i}"
         if with_frames:
             img_ax = axes[2 * i]
@@ -168,8 +202,35 @@ def plot_skill_segmentation(
             img_ax.set_title(title, fontsize=9)
         else:
             band_ax.set_title(title, fontsize=9)
-    fig.tight_layout()
+    if with_phases:
+        used = sorted({int(v) for p in phase_seqs for v in p.tolist()})
+        names = phase_names if phase_names is not None else {}
+        handles = [
+            Patch(color=phase_cmap(v % phase_cmap.N), label=_phase_label(v, names)) for v in used
+        ]
+        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), fontsize=7,
+                   title="expert phase", title_fontsize=7, frameon=False, bbox_to_anchor=(0.5, -0.02))
+    fig.tight_layout(rect=(0, 0.06 if with_phases else 0, 1, 1))
     try:
         return _save(fig, path)
     finally:
         plt.close(fig)
+
+
+def _phase_label(phase: int, names) -> str:
+    if isinstance(names, Mapping):
+        return str(names.get(phase, f"phase {phase}"))
+    return str(names[phase]) if 0 <= phase < len(names) else f"phase {phase}"
+
+
+#: Top of the phase strip, as a fraction of the band axes' height (the skill strip starts a little above it).
+_PHASE_TOP = 0.26
+
+
+def _draw_phase_strip(ax, phases: np.ndarray, cmap, skill_bottom: float) -> None:
+    """The ground-truth phases as a thin strip along the bottom of the skill band ``ax`` (same step axis)."""
+    for phase, start, end in skill_segments(phases):
+        ax.axvspan(start, end, ymax=_PHASE_TOP, color=cmap(phase % cmap.N), lw=0)
+    ax.axhspan(_PHASE_TOP, skill_bottom, color="white", lw=0)
+    ax.set_yticks([_PHASE_TOP / 2, (1 + skill_bottom) / 2])
+    ax.set_yticklabels(["phase", "skill"], fontsize=7)
