@@ -41,8 +41,8 @@ class FinetuneSkillsConfig:
     """Which pretraining checkpoint (the PT of Table 1); 0 = the latest."""
     data: DataConfig = field(default_factory=lambda: DataConfig(tasks=["robosuite/Lift"], batch_size=2))
     """Demos of the held-out task (paper: 50 demos, batch 2)."""
-    loss: SkillLossConfig = field(default_factory=lambda: SkillLossConfig(kl_k_weight=0.0, kl_z_weight=0.0))
-    """Loss weights while finetuning (DEPS zeros both KL weights)."""
+    loss: SkillLossConfig = field(default_factory=lambda: SkillLossConfig(kl_k_weight=0.0, kl_z_weight=0.0, norm_weight=0.0))
+    """Loss weights while finetuning (DEPS: both KL weights 0, no norm penalty)."""
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(epochs=20, checkpoint_every=5))
     """Epochs (paper: 20), lr, seed."""
     eval: EvalConfig = field(default_factory=EvalConfig)

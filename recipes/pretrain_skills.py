@@ -38,19 +38,29 @@ class SkillLossConfig:
     """Weight of the z term (paper: 0.01)."""
     norm_weight: float = 0.1
     """Skill-parameter norm penalty (paper: 0.1)."""
-    z_term: str = "kl"
-    """"kl" (Eq. 4) or "mse" (the reference code)."""
+    z_term: str = "mse"
+    """"mse" (the reference code: Eq. 4's Gaussian KL with constant variances) or "kl" (Eq. 4 with π^Z's std)."""
     norm_on: str = "argmax"
     """Norm penalty on the argmax-q skill's z ("argmax", DEPS) or q-weighted ("expected")."""
     z_noise_std: float = 0.0
-    """Extra Gaussian noise on z while training (DEPS: 0.01)."""
+    """Extra Gaussian noise on z while training, on top of q's std (DEPS's 1/100 is q's fixed std)."""
+    z_stat: str = "mean"
+    """The z that the z term and the norm penalty read: q's "mean" (DEPS) or the "sample"."""
+    detached_nll_weight: float = 0.0
+    """Weight of an extra NLL with detached skill weights (the reference code's "corrected" term: 1)."""
+    finetune_z: str = "mean"
+    """z while finetuning: π^Z's "mean" (DEPS) or a "sample" of π^Z."""
 
     def __post_init__(self):
         if self.z_term not in ("kl", "mse"):
             raise ValueError(f"loss.z_term must be 'kl' or 'mse', got {self.z_term!r}")
         if self.norm_on not in ("argmax", "expected"):
             raise ValueError(f"loss.norm_on must be 'argmax' or 'expected', got {self.norm_on!r}")
-        for name in ("kl_k_weight", "kl_z_weight", "norm_weight", "z_noise_std"):
+        if self.z_stat not in ("mean", "sample"):
+            raise ValueError(f"loss.z_stat must be 'mean' or 'sample', got {self.z_stat!r}")
+        if self.finetune_z not in ("mean", "sample"):
+            raise ValueError(f"loss.finetune_z must be 'mean' or 'sample', got {self.finetune_z!r}")
+        for name in ("kl_k_weight", "kl_z_weight", "norm_weight", "z_noise_std", "detached_nll_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"loss.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -66,7 +76,7 @@ def _smoke_model(num_tasks: int = 4):
     return _model_config(
         num_skills=3, param_dim=2, image_keys=(), state_dim=9, object_state_dim=23, num_tasks=num_tasks, task_embed_dim=4,
         q_hidden=16, q_layers=1, q_head_hidden=(16,), prior_hidden=16, prior_layers=1, prior_head_hidden=(16,),
-        lstm_hidden=16, subpolicy_mlp=(16,), n_components=1,
+        lstm_hidden=16, markov_w_hidden=16, compression_hidden=(16,), subpolicy_mlp=(16,), n_components=1,
     )
 
 
@@ -75,7 +85,8 @@ def _cpu_model(num_tasks: int = 4, object_state_dim: int = 23):
     return _model_config(
         num_skills=6, param_dim=2, image_keys=(), state_dim=9, object_state_dim=object_state_dim, num_tasks=num_tasks,
         task_embed_dim=8, q_hidden=64, q_layers=1, q_head_hidden=(64,), prior_hidden=64, prior_layers=1,
-        prior_head_hidden=(64,), lstm_hidden=64, subpolicy_mlp=(128,), n_components=1, action_min_scale=0.05,
+        prior_head_hidden=(64,), lstm_hidden=64, markov_w_hidden=32, compression_hidden=(64, 64), subpolicy_mlp=(64,),
+        n_components=1, action_min_scale=0.05,
     )
 
 
