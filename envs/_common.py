@@ -1,4 +1,5 @@
-"""Pieces shared by the MetaWorld and robosuite wrappers: camera -> key rule, done specs, shift knobs.
+"""Pieces shared by the MetaWorld and robosuite wrappers: camera -> key rule, done specs, shift knobs,
+the task-agnostic object-state slot layout.
 
 Internal: the public entry points are :func:`torchrl_skills.envs.robosuite.camera_keys` and
 :func:`torchrl_skills.envs.metaworld.metaworld_camera_keys`, which differ only in what a wrist camera is.
@@ -15,10 +16,57 @@ from torchrl.data import Categorical, Composite
 
 from torchrl_skills import keys
 
-__all__ = ["RENDER_QUALITIES", "apply_shift_knobs", "assign_camera_keys", "check_render_quality", "done_spec"]
+__all__ = [
+    "RENDER_QUALITIES",
+    "OBJECT_STATE_LAYOUTS",
+    "OBJECT_STATE_SLOTS",
+    "OBJECT_STATE_DIM",
+    "apply_shift_knobs",
+    "assign_camera_keys",
+    "check_object_state_layout",
+    "check_render_quality",
+    "done_spec",
+]
 
 #: ``render_quality`` values of both wrappers: ``"fast"`` (MSAA and reflections off) or ``"default"``.
 RENDER_QUALITIES = ("fast", "default")
+
+#: ``object_state_layout`` values: ``"slots"`` (the task-agnostic layout of :data:`OBJECT_STATE_SLOTS`) or
+#: ``"raw"`` (the simulator's own object-state vector, whose entries differ per task).
+OBJECT_STATE_LAYOUTS = ("slots", "raw")
+
+#: The ``"slots"`` layout of ``("observation", "object_state")``: slot name -> slice of the 23-d vector.
+#: Every slot means the same thing in every task (positions in the world frame, m; quaternions xyzw):
+#: the object to manipulate (pose, and its offset from the gripper), the place target (and its offset
+#: from the object), and an optional second object (zeros when the task has none).
+OBJECT_STATE_SLOTS: dict[str, slice] = {
+    "object_pos": slice(0, 3),
+    "object_quat": slice(3, 7),
+    "object_to_eef": slice(7, 10),  # object pos - eef pos
+    "target_pos": slice(10, 13),
+    "target_to_object": slice(13, 16),  # target pos - object pos
+    "second_pos": slice(16, 19),
+    "second_quat": slice(19, 23),
+}
+#: Size of the ``"slots"`` object state.
+OBJECT_STATE_DIM = 23
+
+
+def check_object_state_layout(layout: str) -> str:
+    """Return ``layout`` if it is one of :data:`OBJECT_STATE_LAYOUTS`.
+
+    Raises:
+        ValueError: any other value (the valid ones are listed).
+
+    Examples:
+        >>> check_object_state_layout("slots")
+        'slots'
+        >>> OBJECT_STATE_SLOTS["target_pos"]
+        slice(10, 13, None)
+    """
+    if layout not in OBJECT_STATE_LAYOUTS:
+        raise ValueError(f"object_state_layout must be one of {list(OBJECT_STATE_LAYOUTS)}, got {layout!r}.")
+    return layout
 
 
 def check_render_quality(render_quality: str) -> str:

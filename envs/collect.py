@@ -24,6 +24,16 @@ a small progress file (``collect_state.json``: attempts and successes per task).
 leaves a dataset marked ``complete: false`` (``DemoDataset.open`` refuses it unless
 ``allow_incomplete=True``); running the same collection again with ``resume=True`` continues where it
 stopped and closes the dataset.
+
+**Object state.** ``object_state_layout="slots"`` (default) stores the task-agnostic 23-d layout of
+:data:`~torchrl_skills.envs.robosuite.OBJECT_STATE_SLOTS` (the same in every task, no padding);
+``"raw"`` stores each task's own simulator vector, zero-padded to a common ``object_state_dim``.
+The metadata records ``object_state_layout`` (and ``object_state_slots`` for ``"slots"``).
+
+**Expert phases.** Scripted experts with a state machine (robosuite) record the phase in which each
+step's action was chosen under :data:`EXPERT_PHASE` (``("expert", "phase")``, int64, shape ``[T]`` per
+episode); ``metadata["expert_phases"]`` lists the phase names it indexes (None for experts without
+phases, e.g. MetaWorld's, whose datasets have no such entry).
 """
 from __future__ import annotations
 
@@ -40,9 +50,10 @@ from tensordict import TensorDictBase
 
 from torchrl_skills import keys
 
-from .experts.base import episode_seed
+from ._common import OBJECT_STATE_DIM, OBJECT_STATE_SLOTS, check_object_state_layout
+from .experts.base import EXPERT_PHASE, episode_seed
 
-__all__ = ["rollout_episode", "collect_episodes", "collect_dataset", "CollectResult", "STATE_FILE"]
+__all__ = ["rollout_episode", "collect_episodes", "collect_dataset", "CollectResult", "STATE_FILE", "EXPERT_PHASE"]
 
 log = logging.getLogger(__name__)
 
@@ -308,6 +319,7 @@ def collect_dataset(
     seed: int = 0,
     render_quality: str = "fast",
     horizon: int | None = None,
+    object_state_layout: str = "slots",
     object_state_dim: int | None = None,
     resume: bool = True,
     progress: bool | None = None,
@@ -334,8 +346,10 @@ def collect_dataset(
         seed: base seed; attempt k of task j uses ``episode_seed(seed, j, k)``.
         render_quality: ``"fast"`` or ``"default"``.
         horizon: episode step budget (default: the task's registry horizon).
-        object_state_dim: pad ``("observation", "object_state")`` to this many dims (tasks differ); default:
-            the largest of the tasks' dims when they differ.
+        object_state_layout: ``"slots"`` (default: the task-agnostic 23-d layout) or ``"raw"`` (robosuite's
+            per-task vector; MetaWorld's envs have one layout).
+        object_state_dim: ``"raw"`` only: pad ``("observation", "object_state")`` to this many dims (tasks
+            differ); default the largest of the tasks' dims when they differ. ``"slots"`` is always 23 dims.
         resume: continue an interrupted collection at ``root`` (otherwise an existing dataset raises).
         progress: show a progress bar (default: unless ``TORCHRL_SKILLS_NO_PROGRESS=1``).
         env_kwargs: extra env constructor arguments.
@@ -346,7 +360,8 @@ def collect_dataset(
         wall time, dataset path and size in bytes, whether it was resumed.
 
     Raises:
-        ValueError: unknown tasks, tasks of several suites, a finished dataset with other settings.
+        ValueError: unknown tasks, tasks of several suites, a finished dataset with other settings, an unknown
+            ``object_state_layout`` or an ``object_state_dim`` other than 23 with ``"slots"``.
     """
     from torchrl_skills.data import DemoWriter
 
@@ -354,6 +369,7 @@ def collect_dataset(
     from .experts import make_expert
 
     root = Path(root)
+    check_object_state_layout(object_state_layout)
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
     specs = [registry.get_task(t) for t in tasks]
@@ -366,11 +382,15 @@ def collect_dataset(
     if len(set(names)) != len(names):
         raise ValueError(f"tasks {names} has duplicates")
     suite = suites[0]
+    slots = suite == "robosuite" and object_state_layout == "slots"
+    if slots and object_state_dim not in (None, OBJECT_STATE_DIM):
+        raise ValueError(f"object_state_dim={object_state_dim} pads the 'raw' layout; the 'slots' layout has "
+                         f"{OBJECT_STATE_DIM} dims: pass object_state_dim=None (or {OBJECT_STATE_DIM}), or object_state_layout='raw'")
     settings = {
         "tasks": names, "episodes_per_task": episodes_per_task, "suite": suite, "robot": robot if suite == "robosuite" else None,
         "cameras": list(cameras if suite == "robosuite" else metaworld_cameras), "image_size": image_size,
         "noise": noise, "variation": variation, "success_only": success_only, "seed": seed,
-        "render_quality": render_quality, "horizon": horizon,
+        "render_quality": render_quality, "horizon": horizon, "object_state_layout": object_state_layout,
     }
     state_path = root / STATE_FILE
     state = None
@@ -401,15 +421,21 @@ def collect_dataset(
     for spec in specs:
         kw = dict(image_size=image_size, render_quality=render_quality, terminate_on_success=True, **env_kwargs)
         if suite == "robosuite":
-            kw.update(cameras=tuple(cameras), robot=robot)
+            kw.update(cameras=tuple(cameras), robot=robot, object_state_layout=object_state_layout)
         else:
             kw.update(cameras=tuple(metaworld_cameras))
         if horizon is not None:
             kw["horizon"] = horizon
         make_kwargs.append(kw)
 
+    from .experts import RobosuiteExpert
+
+    phase_names = list(RobosuiteExpert.phase_names) if suite == "robosuite" else None
     metadata = {
         "collection": {**settings, "expert": "torchrl_skills.envs.experts.make_expert"},
+        "object_state_layout": object_state_layout if suite == "robosuite" else "raw",
+        **({"object_state_slots": {k: [v.start, v.stop] for k, v in OBJECT_STATE_SLOTS.items()}} if slots else {}),
+        "expert_phases": phase_names,
         "env": {"suite": suite, "robot": settings["robot"], "cameras": settings["cameras"], "image_size": image_size,
                 "render_quality": render_quality},
         "package_versions": _package_versions(),
@@ -449,7 +475,7 @@ def collect_dataset(
                           initial=done, unit="ep")
     t0 = time.perf_counter()
     steps_total = 0
-    pad_dim = object_state_dim
+    pad_dim = None if slots else object_state_dim
     try:
         for j, (name, spec, kw) in enumerate(zip(names, specs, make_kwargs)):
             t = state["tasks"][name]
@@ -461,9 +487,9 @@ def collect_dataset(
             seed_everything(episode_seed(seed, j))
             env = registry.make_env(name, seed=episode_seed(seed, j), **kw)
             try:
-                if pad_dim is None and len(names) > 1:
+                if pad_dim is None and len(names) > 1 and not slots:
                     pad_dim = _max_object_dim(registry, names, make_kwargs, suite, env)
-                expert = make_expert(env, variation=variation, seed=episode_seed(seed, j), noise=noise)
+                expert = make_expert(env, variation=variation, seed=episode_seed(seed, j), noise=noise, record_phase=True)
                 language = getattr(env, "language_instruction", None) or spec.language_instruction
 
                 def write(episode, info, name=name, t=t, language=language):
@@ -506,7 +532,8 @@ def collect_dataset(
     if short:
         log.warning("%s: attempt budget ran out for %s (kept / %d wanted); raise max_attempts", root, short,
                     episodes_per_task)
-    writer.close(extra_metadata={"expert_success": per_task, "object_state_dim": pad_dim, "short_tasks": short,
+    writer.close(extra_metadata={"expert_success": per_task, "object_state_dim": OBJECT_STATE_DIM if slots else pad_dim,
+                                 "short_tasks": short,
                                  "episode_info": state["episodes"]})
     size = sum(f.stat().st_size for f in root.rglob("*") if f.is_file())
     metrics = {

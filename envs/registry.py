@@ -4,16 +4,28 @@ Names are ``"<suite>/<task>"``: ``"robosuite/Lift"``, ``"metaworld/reach-v3"``, 
 live here; the MetaWorld entries come from ``torchrl_skills.envs.metaworld.metaworld_task_specs()`` and are
 loaded lazily the first time the registry is read (importing this module imports no simulator).
 
-Splits: ``"train"`` tasks are for pretraining, ``"test"`` tasks are held out for finetuning / the
-task-mismatch shift. For robosuite, the two tasks that have scripted experts (Lift, PickPlaceCan) are the
-held-out ``"test"`` tasks and the other seven are ``"train"``; MetaWorld follows ML10's train / test classes.
+**The robosuite suite (Paper A's Table 1).** Twelve tasks with scripted experts share one set of skills
+(reach, grasp, lift, carry, place, release). Eight are robosuite's own tasks and are ``"train"``; four
+are **variations** held out as ``"test"``: their skills recur in the training tasks, their goal or
+combination is new. A variation runs in a robosuite env (``TaskSpec.env_name`` is the variation's name;
+:data:`~torchrl_skills.envs.experts.tasks.TASK_ENVS` maps it to the env) with its own success check:
+
+* ``robosuite/LiftHigh``: lift the cube 15 cm above its start (Lift lifts it about 4 cm) and hold it;
+* ``robosuite/StackGreenOnRed``: the green cube on the red one (Stack puts red on green);
+* ``robosuite/PickPlaceCanToBreadBin``: the can into the bread's bin quadrant;
+* ``robosuite/PickPlaceMilkToCanBin``: the milk carton into the can's bin quadrant.
+
+:data:`PAPER_A_SUITE` lists them by split. ``robosuite/Door`` has no expert (and no object-state slots: it is
+built with ``object_state_layout="raw"``); it is ``"train"``. MetaWorld follows ML10's train / test classes.
 
 Examples:
     >>> spec = get_task("robosuite/Lift")
     >>> spec.env_name, spec.horizon, spec.language_instruction
     ('Lift', 200, 'lift the red cube')
     >>> [t.name for t in list_tasks(suite="robosuite", split="test")]
-    ['robosuite/Lift', 'robosuite/PickPlaceCan']
+    ['robosuite/LiftHigh', 'robosuite/StackGreenOnRed', 'robosuite/PickPlaceCanToBreadBin', 'robosuite/PickPlaceMilkToCanBin']
+    >>> len(PAPER_A_SUITE["train"]), len(PAPER_A_SUITE["test"])
+    (8, 4)
 """
 from __future__ import annotations
 
@@ -22,7 +34,7 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["TaskSpec", "TASKS", "register_task", "get_task", "list_tasks", "task_index", "make_env"]
+__all__ = ["TaskSpec", "TASKS", "PAPER_A_SUITE", "register_task", "get_task", "list_tasks", "task_index", "make_env"]
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +46,8 @@ class TaskSpec:
     Args:
         name: registry name, ``"<suite>/<task>"``.
         suite: ``"robosuite"`` or ``"metaworld"``.
-        env_name: the simulator's own task name (robosuite env class, MetaWorld env name).
+        env_name: the task name the builder takes: a robosuite env class or a variation of one
+            (``"LiftHigh"``), a MetaWorld env name.
         language_instruction: the task text put in ``"language_instruction"``.
         horizon: default episode length (truncation), in env steps.
         splits: the splits the task belongs to (``"train"``, ``"test"``, ...).
@@ -62,24 +75,41 @@ class TaskSpec:
             raise TypeError(f"TaskSpec {self.name!r}: splits must be a tuple of names, got the string {self.splits!r}")
 
 
-def _rs(env_name, instruction, horizon, splits, objects):
-    return TaskSpec(f"robosuite/{env_name}", "robosuite", env_name, instruction, horizon, splits, objects)
+def _rs(env_name, instruction, horizon, splits, objects, **kwargs):
+    return TaskSpec(f"robosuite/{env_name}", "robosuite", env_name, instruction, horizon, splits, objects, kwargs)
 
 
 #: name -> TaskSpec, in registration order (the order defines :func:`task_index`).
 TASKS: dict[str, TaskSpec] = {
     s.name: s
     for s in [
-        _rs("Lift", "lift the red cube", 200, ("test",), ("cube_main",)),
+        _rs("Lift", "lift the red cube", 200, ("train",), ("cube_main",)),
         _rs("Stack", "stack the red cube on top of the green cube", 400, ("train",), ("cubeA_main", "cubeB_main")),
-        _rs("PickPlaceCan", "pick up the can and place it in its bin", 400, ("test",), ("Can_main",)),
+        _rs("PickPlaceCan", "pick up the can and place it in its bin", 400, ("train",), ("Can_main",)),
         _rs("PickPlaceMilk", "pick up the milk carton and place it in its bin", 400, ("train",), ("Milk_main",)),
         _rs("PickPlaceBread", "pick up the bread and place it in its bin", 400, ("train",), ("Bread_main",)),
         _rs("PickPlaceCereal", "pick up the cereal box and place it in its bin", 400, ("train",), ("Cereal_main",)),
         _rs("NutAssemblySquare", "fit the square nut onto the square peg", 400, ("train",), ("SquareNut_main",)),
         _rs("NutAssemblyRound", "fit the round nut onto the round peg", 400, ("train",), ("RoundNut_main",)),
-        _rs("Door", "turn the handle and open the door", 300, ("train",), ("Door_main",)),
+        _rs("Door", "turn the handle and open the door", 300, ("train",), ("Door_main",), object_state_layout="raw"),
+        # variations (held out): robosuite envs with another goal, checked by the task plan's own success
+        _rs("LiftHigh", "lift the red cube high above the table", 130, ("test",), ("cube_main",)),
+        _rs("StackGreenOnRed", "stack the green cube on top of the red cube", 200, ("test",), ("cubeA_main", "cubeB_main")),
+        _rs("PickPlaceCanToBreadBin", "pick up the can and place it in the bread's bin", 250, ("test",), ("Can_main",)),
+        _rs("PickPlaceMilkToCanBin", "pick up the milk carton and place it in the can's bin", 350, ("test",), ("Milk_main",)),
     ]
+}
+
+#: The robosuite suite of Paper A's Table 1, by split: tasks with scripted experts whose skills are shared;
+#: the ``"test"`` tasks are variations (new goals / combinations of the training tasks' skills).
+PAPER_A_SUITE: dict[str, list[str]] = {
+    "train": [
+        "robosuite/Lift", "robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk", "robosuite/PickPlaceBread",
+        "robosuite/PickPlaceCereal", "robosuite/NutAssemblySquare", "robosuite/NutAssemblyRound",
+    ],
+    "test": [
+        "robosuite/LiftHigh", "robosuite/StackGreenOnRed", "robosuite/PickPlaceCanToBreadBin", "robosuite/PickPlaceMilkToCanBin",
+    ],
 }
 
 _metaworld_loaded = False
@@ -138,14 +168,35 @@ def get_task(name: str) -> TaskSpec:
     raise ValueError(f"unknown task {name!r}; registered tasks: {list(TASKS)}")
 
 
-def list_tasks(suite: str | None = None, split: str | None = None) -> list[TaskSpec]:
-    """Registered tasks, optionally filtered by suite and split, in registration order."""
+def list_tasks(suite: str | None = None, split: str | None = None, *, with_expert: bool = False) -> list[TaskSpec]:
+    """Registered tasks, optionally filtered by suite and split, in registration order.
+
+    Args:
+        suite: ``"robosuite"``, ``"metaworld"`` or None (all).
+        split: ``"train"``, ``"test"``, ... or None (all).
+
+    Keyword Args:
+        with_expert: keep only the tasks that have a scripted expert
+            (:func:`torchrl_skills.envs.experts.supported_tasks`).
+
+    Examples:
+        >>> [t.env_name for t in list_tasks(suite="robosuite", split="train", with_expert=True)][:3]
+        ['Lift', 'Stack', 'PickPlaceCan']
+    """
     if suite != "robosuite":
         _load_metaworld()
     suites = {s.suite for s in TASKS.values()}
     if suite is not None and suite not in suites and suite not in ("robosuite", "metaworld"):
         raise ValueError(f"unknown suite {suite!r}; valid suites: {sorted(suites)}")
-    return [s for s in TASKS.values() if (suite is None or s.suite == suite) and (split is None or split in s.splits)]
+    out = [s for s in TASKS.values() if (suite is None or s.suite == suite) and (split is None or split in s.splits)]
+    if with_expert:
+        from torchrl_skills.envs.experts import supported_tasks
+
+        experts = set(supported_tasks("robosuite"))
+        if suite != "robosuite" and any(s.suite == "metaworld" for s in out):
+            experts |= set(supported_tasks("metaworld"))
+        out = [s for s in out if s.name in experts]
+    return out
 
 
 def task_index(name: str, suite: str | None = None, split: str | None = None) -> int:

@@ -12,8 +12,30 @@ Output keys (defaults):
   ``image_keys={camera: key}`` overrides any of these.
 - ``("observation", "state")``: float32, the robosuite obs keys in ``state_keys`` concatenated; default
   ``("robot0_joint_pos", "robot0_gripper_qpos")`` = 7 + 2 dims for Panda, as LIBERO and DEPS.
-- ``("observation", "object_state")``: float32, robosuite's ``object-state`` vector.
-- ``"success"``: bool ``(1,)``, ``env._check_success()`` at every step (reset included).
+- ``("observation", "object_state")``: float32 ``(23,)``, in the task-agnostic **slot layout**
+  (``object_state_layout="slots"``, default), the same meaning in every task
+  (:data:`~torchrl_skills.envs._common.OBJECT_STATE_SLOTS` names the slices):
+
+  ========  ==================  ============================================================
+  slice     slot                meaning
+  ========  ==================  ============================================================
+  0:3       ``object_pos``      position of the object to manipulate
+  3:7       ``object_quat``     its quaternion (robosuite's x, y, z, w)
+  7:10      ``object_to_eef``   object position minus gripper (eef) position
+  10:13     ``target_pos``      place target: PickPlace the point of the target bin quadrant
+                                the expert aims for; Stack the top of the other cube;
+                                NutAssembly the peg; Lift the cube's start position (recorded
+                                at reset) + (0, 0, lift height)
+  13:16     ``target_to_object``  target position minus object position
+  16:19     ``second_pos``      position of the second object (Stack: the other cube), else 0
+  19:23     ``second_quat``     its quaternion, else 0
+  ========  ==================  ============================================================
+
+  The slots come from the task's plan (:mod:`torchrl_skills.envs.experts.tasks`), the one its
+  scripted expert follows. ``object_state_layout="raw"`` gives robosuite's own ``object-state``
+  vector instead (its size and entries differ per task); tasks without a plan (Door) need it.
+- ``"success"``: bool ``(1,)``, at every step (reset included): the task plan's own check for task
+  variations (``"LiftHigh"``, ``"StackGreenOnRed"``, ...), else robosuite's ``env._check_success()``.
 - ``"language_instruction"``: the task text (NonTensor) from :mod:`torchrl_skills.envs.registry`.
 - ``"task_id"``: int64 ``(1,)``, only when ``task_id=`` is given.
 - ``"reward"``: robosuite's own reward. With robosuite's defaults (``reward_shaping=False``,
@@ -26,7 +48,11 @@ Output keys (defaults):
 Actions: 7-d, bounded in [-1, 1] (robosuite's default OSC_POSE controller: 6 arm deltas + gripper).
 
 For scripted experts the env exposes ``base_env`` (the robosuite env), ``raw_obs`` (the last robosuite
-observation dict, numpy, refreshed on every reset / step), ``task``, ``robot`` and ``language_instruction``.
+observation dict, numpy, refreshed on every reset / step), ``task_plan`` (the task's plan, rebuilt at every
+reset; None without one), ``task``, ``robot`` and ``language_instruction``.
+
+Tasks are robosuite env names or **variations** of them (:data:`~torchrl_skills.envs.experts.tasks.TASK_ENVS`:
+``"LiftHigh"`` runs in ``Lift``, ``"PickPlaceCanToBreadBin"`` in ``PickPlaceCan``, ...).
 
 Performance notes (2-core CPU, llvmpipe): ``hard_reset=False`` (default) resets in about 0.14 s instead of
 2.2 s; ``render_quality="fast"`` (default) turns MSAA and reflections off, a step with two 84x84 cameras
@@ -48,10 +74,30 @@ from torchrl.envs.common import _EnvWrapper
 
 from torchrl_skills import keys
 from torchrl_skills.envs import _gl
-from torchrl_skills.envs._common import apply_shift_knobs, assign_camera_keys, check_render_quality, done_spec
+from torchrl_skills.envs._common import (
+    OBJECT_STATE_DIM,
+    OBJECT_STATE_LAYOUTS,
+    OBJECT_STATE_SLOTS,
+    apply_shift_knobs,
+    assign_camera_keys,
+    check_object_state_layout,
+    check_render_quality,
+    done_spec,
+)
+from torchrl_skills.envs.experts.tasks import ROBOSUITE_TASKS, TASK_ENVS, PickPlacePlan, build_plan, robosuite_env_name
 from torchrl_skills.envs.shifts import CameraOrbit, ColorRandomizer
 
-__all__ = ["RobosuiteWrapper", "RobosuiteEnv", "camera_keys", "DEFAULT_STATE_KEYS", "DEFAULT_CAMERAS"]
+__all__ = [
+    "RobosuiteWrapper",
+    "RobosuiteEnv",
+    "camera_keys",
+    "slot_object_state",
+    "DEFAULT_STATE_KEYS",
+    "DEFAULT_CAMERAS",
+    "OBJECT_STATE_SLOTS",
+    "OBJECT_STATE_LAYOUTS",
+    "OBJECT_STATE_DIM",
+]
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +136,31 @@ def camera_keys(cameras: Sequence[str], image_keys: Mapping[str, Any] | None = N
     return assign_camera_keys(cameras, image_keys, lambda cam: "eye_in_hand" in cam)
 
 
+def slot_object_state(plan: PickPlacePlan, env, raw: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The 23-d slot-layout object state (:data:`OBJECT_STATE_SLOTS`) of a task plan, from a raw robosuite obs.
+
+    Args:
+        plan: the task's plan (``env.task_plan`` of a :class:`RobosuiteWrapper`).
+        env: the robosuite env.
+        raw: a robosuite observation dict (privileged: ``<obj>_pos``, ``<obj>_quat``, ``robot0_eef_pos``).
+
+    Returns:
+        a float32 array of shape ``(23,)``.
+    """
+    out = np.zeros(OBJECT_STATE_DIM, dtype=np.float64)
+    pos = np.asarray(raw[f"{plan.obj}_pos"], dtype=np.float64)
+    target = plan.place_target(env, raw)
+    out[OBJECT_STATE_SLOTS["object_pos"]] = pos
+    out[OBJECT_STATE_SLOTS["object_quat"]] = raw[f"{plan.obj}_quat"]
+    out[OBJECT_STATE_SLOTS["object_to_eef"]] = pos - np.asarray(raw["robot0_eef_pos"], dtype=np.float64)
+    out[OBJECT_STATE_SLOTS["target_pos"]] = target
+    out[OBJECT_STATE_SLOTS["target_to_object"]] = target - pos
+    if plan.second_obj is not None:
+        out[OBJECT_STATE_SLOTS["second_pos"]] = raw[f"{plan.second_obj}_pos"]
+        out[OBJECT_STATE_SLOTS["second_quat"]] = raw[f"{plan.second_obj}_quat"]
+    return out.astype(np.float32)
+
+
 def _default_instruction(task: str) -> str:
     return " ".join(re.findall(r"[A-Z][a-z]*|[a-z]+|\d+", task)).lower()
 
@@ -104,6 +175,10 @@ class RobosuiteWrapper(_EnvWrapper):
             own the horizon; otherwise the horizon is capped at the robosuite env's.
 
     Keyword Args:
+        task (str, optional): the task name, a variation of the robosuite env's task (``"LiftHigh"`` around a
+            ``Lift`` env); default the robosuite env's class name.
+        object_state_layout (str): ``"slots"`` (default: the task-agnostic 23-d layout of the module doc) or
+            ``"raw"`` (robosuite's ``object-state`` vector).
         image_keys (dict, optional): camera -> key overrides of the camera -> key rule.
         state_keys (sequence of str, optional): robosuite obs keys concatenated into ``("observation","state")``.
             Default :data:`DEFAULT_STATE_KEYS`.
@@ -135,6 +210,8 @@ class RobosuiteWrapper(_EnvWrapper):
         self,
         env=None,
         *,
+        task: str | None = None,
+        object_state_layout: str = "slots",
         image_keys: Mapping[str, Any] | None = None,
         state_keys: Sequence[str] | None = None,
         horizon: int | None = None,
@@ -148,6 +225,7 @@ class RobosuiteWrapper(_EnvWrapper):
         **kwargs,
     ):
         check_render_quality(render_quality)
+        check_object_state_layout(object_state_layout)
         if camera_shift is not None and not isinstance(camera_shift, CameraOrbit):
             raise TypeError(f"camera_shift must be a CameraOrbit, got {type(camera_shift).__name__}")
         if color_shift is not None and not isinstance(color_shift, ColorRandomizer):
@@ -156,6 +234,9 @@ class RobosuiteWrapper(_EnvWrapper):
             raise ValueError(f"horizon must be > 0, got {horizon}")
         if state_keys is not None and isinstance(state_keys, str):
             raise TypeError(f"state_keys must be a sequence of robosuite obs keys, got the string {state_keys!r}")
+        self._task_arg = task
+        self.object_state_layout = object_state_layout
+        self.task_plan: PickPlacePlan | None = None
         self._image_key_overrides = dict(image_keys or {})
         self.proprio_keys = tuple(state_keys) if state_keys is not None else DEFAULT_STATE_KEYS
         self._horizon_arg = horizon
@@ -220,7 +301,18 @@ class RobosuiteWrapper(_EnvWrapper):
         self._flip = macros.IMAGE_CONVENTION == "opengl"
         self.cameras = tuple(env.camera_names) if env.use_camera_obs else ()
         self.image_keys = camera_keys(self.cameras, self._image_key_overrides)
-        self.task = type(env).__name__
+        sim_task = type(env).__name__
+        self.task = self._task_arg if self._task_arg is not None else sim_task
+        if robosuite_env_name(self.task) != sim_task:
+            raise ValueError(
+                f"task {self.task!r} runs in robosuite's {robosuite_env_name(self.task)!r}, but the env is a {sim_task!r}; "
+                f"variations of {sim_task!r}: {[v for v, e in TASK_ENVS.items() if e == sim_task]}"
+            )
+        if self.object_state_layout == "slots" and self.task not in ROBOSUITE_TASKS:
+            raise ValueError(
+                f"robosuite task {self.task!r} has no object-state slot layout (tasks with one: {sorted(ROBOSUITE_TASKS)}); "
+                "pass object_state_layout='raw'"
+            )
         self.robot = env.robots[0].name if len(env.robots) == 1 else tuple(r.name for r in env.robots)
         horizon = self._horizon_arg if self._horizon_arg is not None else self._default_horizon(env)
         if not env.ignore_done and horizon > env.horizon:
@@ -229,11 +321,17 @@ class RobosuiteWrapper(_EnvWrapper):
         self.horizon = int(horizon)
         self.language_instruction = self._instruction_arg or self._default_instruction()
         obs = env.reset()
+        self._start_episode(obs)
         missing = [k for k in self.proprio_keys if k not in obs]
         if missing:
             valid = [k for k, v in obs.items() if np.ndim(v) <= 1]
             raise ValueError(f"state_keys {missing} are not robosuite observations of {self.task}; valid keys: {valid}")
-        self._has_object_state = "object-state" in obs
+        if self.object_state_layout == "slots" and f"{self.task_plan.obj}_pos" not in obs:
+            raise ValueError(
+                f"the 'slots' object state of {self.task} reads robosuite's {self.task_plan.obj}_pos / _quat observations, "
+                "which this env does not make (use_object_obs=False?); keep use_object_obs=True or pass object_state_layout='raw'"
+            )
+        self._has_object_state = self.object_state_layout == "slots" or "object-state" in obs
         state_dim = int(sum(np.size(obs[k]) for k in self.proprio_keys))
         observation = Composite(
             {keys.STATE[1]: Unbounded(shape=(state_dim,), dtype=torch.float32, device=self.device)},
@@ -241,7 +339,8 @@ class RobosuiteWrapper(_EnvWrapper):
             device=self.device,
         )
         if self._has_object_state:
-            observation[keys.OBJECT_STATE[1]] = Unbounded(shape=(np.size(obs["object-state"]),), dtype=torch.float32, device=self.device)
+            dim = OBJECT_STATE_DIM if self.object_state_layout == "slots" else np.size(obs["object-state"])
+            observation[keys.OBJECT_STATE[1]] = Unbounded(shape=(int(dim),), dtype=torch.float32, device=self.device)
         spec = Composite(
             {
                 keys.OBSERVATION: observation,
@@ -282,6 +381,21 @@ class RobosuiteWrapper(_EnvWrapper):
         return spec.language_instruction if spec is not None else _default_instruction(self.task)
 
     # ------------------------------------------------------------------ data
+    def _start_episode(self, obs: dict) -> None:
+        """Record the reset observation and rebuild the task plan from it (Lift's target = start + height)."""
+        self.raw_obs = obs
+        self.task_plan = build_plan(self.task, self._env, obs) if self.task in ROBOSUITE_TASKS else None
+
+    def _success(self) -> bool:
+        if self.task_plan is not None:
+            return self.task_plan.check_success(self._env, self.raw_obs)
+        return bool(self._env._check_success())
+
+    def _object_state(self, obs: dict) -> np.ndarray:
+        if self.object_state_layout == "slots":
+            return slot_object_state(self.task_plan, self._env, obs)
+        return np.asarray(obs["object-state"], dtype=np.float32)
+
     def _read_image(self, image: np.ndarray) -> torch.Tensor:
         if self._flip:
             image = image[::-1]
@@ -291,7 +405,7 @@ class RobosuiteWrapper(_EnvWrapper):
         state = np.concatenate([np.atleast_1d(obs[k]) for k in self.proprio_keys]).astype(np.float32)
         observation = {keys.STATE[1]: torch.from_numpy(state)}
         if self._has_object_state:
-            observation[keys.OBJECT_STATE[1]] = torch.from_numpy(np.asarray(obs["object-state"], dtype=np.float32))
+            observation[keys.OBJECT_STATE[1]] = torch.from_numpy(self._object_state(obs))
         data = {keys.OBSERVATION: observation, keys.SUCCESS: torch.tensor([success])}
         out = TensorDict(data, batch_size=[])
         for cam, key in self.image_keys.items():
@@ -329,9 +443,9 @@ class RobosuiteWrapper(_EnvWrapper):
         rerender = self._apply_shifts() or rerender
         if rerender and self.cameras:
             obs = self._env._get_observations(force_update=True)
-        self.raw_obs = obs
+        self._start_episode(obs)
         self._elapsed = 0
-        out = self._read_obs(obs, bool(self._env._check_success()))
+        out = self._read_obs(obs, self._success())
         out.update(self.full_done_spec.zero())
         return out
 
@@ -340,7 +454,7 @@ class RobosuiteWrapper(_EnvWrapper):
         obs, reward, _, _ = self._env.step(action)
         self.raw_obs = obs
         self._elapsed += 1
-        success = bool(self._env._check_success())
+        success = self._success()
         terminated = success and self.terminate_on_success
         truncated = self._elapsed >= self.horizon and not terminated
         out = self._read_obs(obs, success)
@@ -380,7 +494,9 @@ class RobosuiteEnv(RobosuiteWrapper):
     """A robosuite task as a TorchRL env, built from names (picklable: ``ParallelEnv`` can spawn it).
 
     Args:
-        task: a robosuite env name (``"Lift"``, ``"PickPlaceCan"``, ... see ``robosuite.ALL_ENVIRONMENTS``).
+        task: a robosuite env name (``"Lift"``, ``"PickPlaceCan"``, ... see ``robosuite.ALL_ENVIRONMENTS``) or a
+            task variation (``"LiftHigh"``, ``"StackGreenOnRed"``, ``"PickPlaceCanToBreadBin"``,
+            ``"PickPlaceMilkToCanBin"``: :data:`~torchrl_skills.envs.experts.tasks.TASK_ENVS`).
         robot: a robosuite robot (``"Panda"``, ``"Sawyer"``, ``"IIWA"``, ``"Jaco"``, ``"Kinova3"``,
             ``"UR5e"``, ...) or a tuple of robots for two-arm tasks.
 
@@ -388,6 +504,7 @@ class RobosuiteEnv(RobosuiteWrapper):
         cameras: camera names rendered each step; ``()`` = no rendering (a fast state-only env).
         image_size: an int (square) or ``(height, width)``.
         horizon: truncation horizon; default the task registry's (200 for Lift, 400 for PickPlaceCan, ...).
+        object_state_layout: ``"slots"`` (default, the task-agnostic 23-d layout) or ``"raw"``.
         state_keys: robosuite obs keys concatenated into ``("observation", "state")``.
         image_keys: camera -> key overrides of the camera -> key rule.
         terminate_on_success: end episodes on success (default False).
@@ -423,6 +540,7 @@ class RobosuiteEnv(RobosuiteWrapper):
         cameras: Sequence[str] = DEFAULT_CAMERAS,
         image_size: int | tuple[int, int] = 84,
         horizon: int | None = None,
+        object_state_layout: str = "slots",
         state_keys: Sequence[str] | None = None,
         image_keys: Mapping[str, Any] | None = None,
         terminate_on_success: bool = False,
@@ -443,9 +561,12 @@ class RobosuiteEnv(RobosuiteWrapper):
             cameras = (cameras,)
         cameras = tuple(cameras)
         check_render_quality(render_quality)
+        check_object_state_layout(object_state_layout)
         env = self._make_robosuite(task, robot, cameras, image_size, hard_reset, dict(env_kwargs or {}), seed)
         super().__init__(
             env,
+            task=task,
+            object_state_layout=object_state_layout,
             image_keys=image_keys,
             state_keys=state_keys,
             horizon=horizon,
@@ -467,8 +588,12 @@ class RobosuiteEnv(RobosuiteWrapper):
     @staticmethod
     def _make_robosuite(task, robot, cameras, image_size, hard_reset, env_kwargs, seed):
         robosuite = _import_robosuite()
-        if task not in robosuite.ALL_ENVIRONMENTS:
-            raise ValueError(f"unknown robosuite task {task!r}; valid tasks: {sorted(robosuite.ALL_ENVIRONMENTS)}")
+        if robosuite_env_name(task) not in robosuite.ALL_ENVIRONMENTS:
+            raise ValueError(
+                f"unknown robosuite task {task!r}; valid tasks: {sorted(robosuite.ALL_ENVIRONMENTS)} "
+                f"and the variations {sorted(TASK_ENVS)}"
+            )
+        task = robosuite_env_name(task)
         robots = [robot] if isinstance(robot, str) else list(robot)
         bad = [r for r in robots if r not in robosuite.ALL_ROBOTS]
         if bad:

@@ -17,8 +17,9 @@ Examples:
 """
 from __future__ import annotations
 
-from .base import ScriptedPolicy, episode_seed, unwrap_env
-from .robosuite import ROBOSUITE_TASKS, PickPlacePlan, RobosuiteExpert
+from .base import EXPERT_PHASE, ScriptedPolicy, episode_seed, unwrap_env
+from .robosuite import PHASE_NAMES, RobosuiteExpert
+from .tasks import ROBOSUITE_TASKS, TASK_ENVS, PickPlacePlan, build_plan, robosuite_env_name
 from .variations import OPERATOR_STYLES, ExpertVariation, resolve_variation, sample_variation
 
 __all__ = [
@@ -29,6 +30,11 @@ __all__ = [
     "MetaWorldExpert",
     "PickPlacePlan",
     "ROBOSUITE_TASKS",
+    "TASK_ENVS",
+    "PHASE_NAMES",
+    "EXPERT_PHASE",
+    "build_plan",
+    "robosuite_env_name",
     "ExpertVariation",
     "OPERATOR_STYLES",
     "sample_variation",
@@ -98,7 +104,7 @@ def make_expert(env, *, variation=None, seed: int = 0, noise: float = 0.0, **kwa
             name from :data:`OPERATOR_STYLES`, or an :class:`ExpertVariation`.
         seed: base seed of the variations and the noise.
         noise: std of Gaussian noise on every action dim (clipped to the action bounds); 0 = none.
-        **kwargs: passed to the expert class (``action_key``, ``task``).
+        **kwargs: passed to the expert class (``action_key``, ``record_phase``, ``task``).
 
     Raises:
         ValueError: the env's task has no expert (the supported tasks are listed).

@@ -22,6 +22,11 @@ A reset that follows an explicit :meth:`reset` before any step is not applied tw
 with a generator reseeded at every episode from the episode seed (so episode i is reproducible on
 its own, which resumable collection needs). It is the same perturbation as
 ``torchrl_skills.envs.shifts.NoisyPolicy`` applied to the expert.
+
+**Phases.** An expert with a state machine names its phases in ``phase_names`` and keeps the phase in
+which its last action was chosen in ``action_phase``. With ``record_phase=True`` it writes that phase
+under :data:`EXPERT_PHASE` (``("expert", "phase")``, int64, shape ``()``) with every action, so demos
+carry the ground-truth segmentation. Experts without phases (``phase_names = None``) write nothing.
 """
 from __future__ import annotations
 
@@ -37,9 +42,12 @@ from torchrl_skills import keys
 
 from .variations import ExpertVariation, resolve_variation
 
-__all__ = ["ScriptedPolicy", "episode_seed", "unwrap_env"]
+__all__ = ["ScriptedPolicy", "episode_seed", "unwrap_env", "EXPERT_PHASE"]
 
 log = logging.getLogger(__name__)
+
+#: the expert's phase per step in scripted demos (int64; names in the dataset metadata ``"expert_phases"``).
+EXPERT_PHASE = getattr(keys, "EXPERT_PHASE", ("expert", "phase"))
 
 
 def episode_seed(*parts: int) -> int:
@@ -91,19 +99,27 @@ class ScriptedPolicy(TensorDictModuleBase):
         seed: base seed; episode e without an explicit seed uses ``episode_seed(seed, e)``.
         noise: std of the Gaussian action noise (0 = none), see the module docstring.
         action_key: where the action is written.
+        record_phase: also write the phase of each action under ``phase`` (:data:`EXPERT_PHASE`), if the
+            expert has phases.
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Keys the expert reads (episode markers) and writes (the action)."""
+        """Keys the expert reads (episode markers) and writes (the action, and the phase if recorded)."""
 
         action: object = keys.ACTION
+        phase: object = EXPERT_PHASE
         is_init: object = keys.IS_INIT
         step_count: object = keys.STEP
 
     default_keys = _AcceptedKeys()
+    #: names of the expert's phases (indexed by ``action_phase``); None: an expert without phases.
+    phase_names: tuple[str, ...] | None = None
+    #: the phase in which the last action was chosen (None before the first action / without phases).
+    action_phase: int | None = None
 
-    def __init__(self, env, *, variation=None, seed: int = 0, noise: float = 0.0, action_key=None):
+    def __init__(self, env, *, variation=None, seed: int = 0, noise: float = 0.0, action_key=None,
+                 record_phase: bool = False):
         super().__init__()
         if noise < 0:
             raise ValueError(f"noise must be >= 0 (an action-noise std), got {noise}")
@@ -115,8 +131,9 @@ class ScriptedPolicy(TensorDictModuleBase):
         self._tensor_keys = self._AcceptedKeys()
         if action_key is not None:
             self._tensor_keys.action = action_key
+        self.record_phase = bool(record_phase) and self.phase_names is not None
         self.in_keys = []
-        self.out_keys = [self._tensor_keys.action]
+        self.out_keys = self._declared_out_keys()
         self._episode = -1
         self._fresh = False
         self._last_counter = None
@@ -126,21 +143,24 @@ class ScriptedPolicy(TensorDictModuleBase):
         self.low, self.high = self._action_bounds()
 
     # ------------------------------------------------------------------ keys
+    def _declared_out_keys(self) -> list:
+        return [self._tensor_keys.action] + ([self._tensor_keys.phase] if self.record_phase else [])
+
     @property
     def tensor_keys(self) -> _AcceptedKeys:
         return self._tensor_keys
 
     def set_keys(self, **kwargs) -> "ScriptedPolicy":
-        """Change the keys read/written (``action``, ``is_init``, ``step_count``); returns self.
+        """Change the keys read/written (``action``, ``phase``, ``is_init``, ``step_count``); returns self.
 
         Raises:
             ValueError: an unknown key name.
         """
         for name, value in kwargs.items():
             if not hasattr(self._tensor_keys, name):
-                raise ValueError(f"{type(self).__name__}.set_keys: unknown key {name!r}; valid: action, is_init, step_count")
+                raise ValueError(f"{type(self).__name__}.set_keys: unknown key {name!r}; valid: action, phase, is_init, step_count")
             setattr(self._tensor_keys, name, value)
-        self.out_keys = [self._tensor_keys.action]
+        self.out_keys = self._declared_out_keys()
         return self
 
     # ---------------------------------------------------------------- resets
@@ -204,6 +224,9 @@ class ScriptedPolicy(TensorDictModuleBase):
         spec = self.env.action_spec
         value = torch.as_tensor(action, dtype=spec.dtype, device=spec.device).reshape(spec.shape)
         tensordict.set(self._tensor_keys.action, value)
+        if self.record_phase:
+            phase = -1 if self.action_phase is None else int(self.action_phase)
+            tensordict.set(self._tensor_keys.phase, torch.tensor(phase, dtype=torch.int64, device=spec.device))
         return tensordict
 
     # ------------------------------------------------------------- subclass

@@ -53,8 +53,11 @@ class MetaWorldExpert(ScriptedPolicy):
         torch.Size([500, 4])
     """
 
-    def __init__(self, env, *, variation=None, seed: int = 0, noise: float = 0.0, action_key=None, task: str | None = None):
-        super().__init__(env, variation=variation, seed=seed, noise=noise, action_key=action_key)
+    def __init__(self, env, *, variation=None, seed: int = 0, noise: float = 0.0, action_key=None,
+                 record_phase: bool = False, task: str | None = None):
+        # MetaWorld's policies have no phases: ``record_phase`` records nothing
+        super().__init__(env, variation=variation, seed=seed, noise=noise, action_key=action_key,
+                         record_phase=record_phase)
         from metaworld.policies import ENV_POLICY_MAP
 
         name = task if task is not None else getattr(self.env, "env_name", None)

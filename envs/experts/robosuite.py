@@ -1,7 +1,10 @@
 """Scripted closed-loop experts for robosuite tasks, built from shared skills.
 
-Every task is one :class:`PickPlacePlan`: which object to take, where to hold it (grasp point and
-finger axis in the object's frame) and where to put it. The same state machine runs them all,
+Every task is one :class:`~torchrl_skills.envs.experts.tasks.PickPlacePlan` (see
+:mod:`torchrl_skills.envs.experts.tasks`): which object to take, where to hold it (grasp point and
+finger axis in the object's frame) and where to put it. The expert reads the plan the env built at
+its last reset (``env.task_plan``), so it aims for exactly the goal the env reports in its
+object-state slots and checks for success. The same state machine runs every task,
 with the skills *reach above -> descend -> grasp -> lift -> carry -> lower -> release -> retreat*:
 
 * the arm action is ``clip(gain * (target - eef), -1, 1)`` on the OSC_POSE position deltas;
@@ -17,6 +20,10 @@ It reads the privileged robosuite observation ``env.raw_obs`` (``<obj>_pos``, ``
 ``robot0_eef_pos``, ``robot0_eef_quat``) and static scene facts from ``env.base_env`` (bin
 placement, peg positions, object sizes).
 
+**Phases.** The machine's phase per step is exposed as :attr:`RobosuiteExpert.action_phase` (the phase
+in which the last action was chosen; names in :data:`PHASE_NAMES`). With ``record_phase=True`` the
+expert also writes it under ``("expert", "phase")`` (int64, one per step) next to the action.
+
 Reference:
     Zhu et al., "robosuite: A Modular Simulation Framework and Benchmark for Robot Learning" (tasks
     and OSC_POSE controller).
@@ -24,32 +31,20 @@ Reference:
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
 from .base import ScriptedPolicy
+from .tasks import ROBOSUITE_TASKS, PickPlacePlan, _half_height, _quat2mat, build_plan
 
-__all__ = ["RobosuiteExpert", "PickPlacePlan", "ROBOSUITE_TASKS"]
+__all__ = ["RobosuiteExpert", "PickPlacePlan", "ROBOSUITE_TASKS", "PHASE_NAMES"]
 
 log = logging.getLogger(__name__)
 
 # phases of the state machine
 REACH, DESCEND, GRASP, LIFT, CARRY, LOWER, RELEASE, RETREAT, HOLD, TIP = range(10)
+#: names of the state machine's phases, indexed by the phase ids recorded under ``("expert", "phase")``.
 PHASE_NAMES = ("reach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "hold", "tip")
-
-
-def _quat2mat(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a robosuite (x, y, z, w) quaternion."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / max(np.linalg.norm(q), 1e-12)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _rotvec(r: np.ndarray) -> np.ndarray:
@@ -72,191 +67,6 @@ def _horizontal(v: np.ndarray) -> np.ndarray:
     return h / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
 
 
-@dataclass
-class PickPlacePlan:
-    """What one task asks of the pick-and-place state machine.
-
-    Args:
-        obj: prefix of the object's entries in ``raw_obs`` (``<obj>_pos``, ``<obj>_quat``).
-        grasp_point: grasp point in the object's frame (m), e.g. a nut's handle.
-        grasp_axes: object-frame directions (3-vectors) the fingers may close along; the one closest
-            (up to sign) to the current finger direction is used.
-        goal: ``fn(base_env, raw_obs) -> xyz`` of the object's position when released, or None to
-            just lift and hold (Lift).
-        carry_z: ``fn(base_env, raw_obs) -> z`` of the object while carrying (or the lift height).
-        place_yaw_period: if set (radians), the object is turned while carrying so that its yaw
-            becomes a multiple of this (a square nut on a square peg: pi / 2).
-        release_clearance: the eef must be this far (m) above the object after releasing.
-        tip_toward: ``fn(base_env, raw_obs) -> xy``: after releasing, push the object over with a finger,
-            along the finger axis, towards this point (a tall box that must end up lying down).
-        tip_distance: how far (m) the finger pushes when tipping.
-    """
-
-    obj: str
-    grasp_point: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    grasp_axes: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
-    goal: Callable | None = None
-    carry_z: Callable | None = None
-    place_yaw_period: float | None = None
-    release_clearance: float = 0.12
-    tip_toward: Callable | None = None
-    tip_distance: float = 0.10
-
-
-# -------------------------------------------------------------------- tasks
-def _table_z(env) -> float:
-    return float(np.asarray(getattr(env, "table_offset", (0, 0, 0.8)))[2])
-
-
-def _half_height(env, obj_name: str) -> float:
-    """Half the height of a robosuite object (its first contact geom's box/cylinder size)."""
-    model = env.sim.model
-    for obj in list(getattr(env, "objects", [])) + list(getattr(env, "nuts", [])):
-        if obj.name == obj_name:
-            gid = model.geom_name2id(obj.contact_geoms[0])
-            return float(model.geom_aabb[gid][5])
-    return 0.02
-
-
-def _horizontal_radius(env, obj_name: str) -> float:
-    """Half the diagonal of an object's horizontal footprint (its reach whatever its yaw)."""
-    model = env.sim.model
-    obj = next(o for o in env.objects if o.name == obj_name)
-    half = np.sort(np.asarray(model.geom_aabb[model.geom_name2id(obj.contact_geoms[0])][3:], dtype=np.float64))
-    return float(np.hypot(half[0], half[1]))
-
-
-def _thin_axes(env, obj_name: str, both_if_square: float = 0.1) -> tuple:
-    """Body-frame horizontal direction(s) of an object's thinnest side (where fingers close).
-
-    Mesh geoms are re-framed by MuJoCo, so the box's axes are read from the geom, not the body.
-    Both horizontal axes are returned when the sides differ by less than ``both_if_square``.
-    """
-    model = env.sim.model
-    obj = next(o for o in env.objects if o.name == obj_name)
-    gid = model.geom_name2id(obj.contact_geoms[0])
-    half = np.asarray(model.geom_aabb[gid][3:], dtype=np.float64)
-    rel = _quat2mat(np.roll(np.asarray(model.geom_quat[gid], dtype=np.float64), -1))  # wxyz -> xyzw
-    horiz = [k for k in range(3) if abs(rel[2, k]) < 0.5]  # geom axes lying in the body's xy plane
-    horiz.sort(key=lambda k: half[k])
-    axes = [tuple(rel[:, horiz[0]])]
-    if len(horiz) > 1 and half[horiz[1]] - half[horiz[0]] < both_if_square * half[horiz[0]]:
-        axes.append(tuple(rel[:, horiz[1]]))
-    return tuple(axes)
-
-
-def _bin_quadrant(env) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high) xy corners of the object's target bin quadrant, as ``PickPlace.not_in_bin`` checks it."""
-    i = env.object_id
-    x_low, y_low = float(env.bin2_pos[0]), float(env.bin2_pos[1])
-    if i in (0, 2):
-        x_low -= env.bin_size[0] / 2
-    if i < 2:
-        y_low -= env.bin_size[1] / 2
-    return np.array([x_low, y_low]), np.array([x_low + env.bin_size[0] / 2, y_low + env.bin_size[1] / 2])
-
-
-def _pickplace_goal(env, raw):
-    """The point of the object's target bin quadrant nearest the robot, clear of its walls.
-
-    It is ``max(4.5 cm, object horizontal radius + 1.5 cm)`` inside the walls, so a wide box does not
-    land on a wall.
-    The quadrant's centre (``target_bin_placements``) is at the edge of the Panda's workspace at
-    carry height; its near corner is not.
-    """
-    low, high = _bin_quadrant(env)
-    margin = max(0.045, _horizontal_radius(env, env.objects[env.object_id].name) + 0.015)
-    base = np.asarray(env.robots[0].base_pos, dtype=np.float64)
-    xy = np.clip(base[:2], low + margin, high - margin)
-    z = float(env.bin2_pos[2]) + _half_height(env, env.objects[env.object_id].name) + 0.04
-    return np.array([xy[0], xy[1], z])
-
-
-def _quadrant_centre(env, raw):
-    low, high = _bin_quadrant(env)
-    return (low + high) / 2
-
-
-def _pickplace_carry(env, raw):
-    return float(env.bin2_pos[2]) + 0.25
-
-
-def _stack_goal(env, raw):
-    b = np.asarray(raw["cubeB_pos"], dtype=np.float64)
-    return b + np.array([0.0, 0.0, 0.025 + 0.02 + 0.008])
-
-
-def _stack_carry(env, raw):
-    return float(raw["cubeB_pos"][2]) + 0.12
-
-
-def _lift_carry(env, raw):
-    return _table_z(env) + 0.12
-
-
-def _nut_goal(peg: int):
-    def goal(env, raw):
-        body = env.peg1_body_id if peg == 0 else env.peg2_body_id
-        pos = np.array(env.sim.data.body_xpos[body], dtype=np.float64)
-        return np.array([pos[0], pos[1], _table_z(env) + 0.025])
-
-    return goal
-
-
-def _nut_carry(env, raw):
-    # peg tops are at 0.85 + 0.1 m; carry the nut 6 cm above them
-    return 0.95 + 0.06
-
-
-def _plan_lift(env) -> PickPlacePlan:
-    return PickPlacePlan("cube", goal=None, carry_z=_lift_carry)
-
-
-def _plan_stack(env) -> PickPlacePlan:
-    return PickPlacePlan("cubeA", goal=_stack_goal, carry_z=_stack_carry, release_clearance=0.08)
-
-
-def _plan_pickplace(obj: str, tip: bool = False):
-    def plan(env) -> PickPlacePlan:
-        # tall objects (Cereal, Milk) are held 3 cm below their top (the fingers reach no deeper)
-        z = max(0.0, _half_height(env, obj) - 0.03)
-        return PickPlacePlan(
-            obj, grasp_point=(0.0, 0.0, z), grasp_axes=_thin_axes(env, obj), goal=_pickplace_goal, carry_z=_pickplace_carry,
-            tip_toward=_quadrant_centre if tip else None,
-        )
-
-    return plan
-
-
-def _plan_nut(obj: str, handle: float, peg: int, period):
-    def plan(env) -> PickPlacePlan:
-        return PickPlacePlan(
-            obj, grasp_point=(handle, 0.0, 0.0), grasp_axes=((0.0, 1.0, 0.0),), goal=_nut_goal(peg), carry_z=_nut_carry,
-            place_yaw_period=period,
-        )
-
-    return plan
-
-
-#: robosuite task name -> plan factory (``fn(base_env) -> PickPlacePlan``).
-ROBOSUITE_TASKS: dict[str, Callable[[object], PickPlacePlan]] = {
-    "Lift": _plan_lift,
-    "Stack": _plan_stack,
-    # Can and Milk have square sections (either axis); Bread (4 x 4.8 cm) and Cereal (3 x 10 cm)
-    # are grasped across their thin side.
-    "PickPlaceCan": _plan_pickplace("Can"),
-    "PickPlaceMilk": _plan_pickplace("Milk"),
-    "PickPlaceBread": _plan_pickplace("Bread"),
-    # an upright cereal box (15 cm tall) has its centre at the bin's 0.1 m success height limit:
-    # it is pushed over after being released
-    "PickPlaceCereal": _plan_pickplace("Cereal", tip=True),
-    "NutAssemblySquare": _plan_nut("SquareNut", 0.054, 0, np.pi / 2),
-    # the round nut fits whatever its yaw; it is turned like the square one to keep its handle (and the
-    # gripper) on the robot side of the peg
-    "NutAssemblyRound": _plan_nut("RoundNut", 0.06, 1, np.pi / 2),
-}
-
-
 class RobosuiteExpert(ScriptedPolicy):
     """Scripted pick-and-place expert for a robosuite task (see the module docstring).
 
@@ -264,7 +74,7 @@ class RobosuiteExpert(ScriptedPolicy):
         env: a :class:`~torchrl_skills.envs.robosuite.RobosuiteEnv` (or a TransformedEnv around one).
 
     Keyword Args:
-        variation, seed, noise, action_key: see :class:`~torchrl_skills.envs.experts.base.ScriptedPolicy`.
+        variation, seed, noise, action_key, record_phase: see :class:`~torchrl_skills.envs.experts.base.ScriptedPolicy`.
         task: override the task name (default: ``env.task``).
 
     Raises:
@@ -287,8 +97,12 @@ class RobosuiteExpert(ScriptedPolicy):
     #: give up on a phase after this many steps (then continue with the next one)
     phase_timeout = 80
 
-    def __init__(self, env, *, variation=None, seed: int = 0, noise: float = 0.0, action_key=None, task: str | None = None):
-        super().__init__(env, variation=variation, seed=seed, noise=noise, action_key=action_key)
+    phase_names = PHASE_NAMES
+
+    def __init__(self, env, *, variation=None, seed: int = 0, noise: float = 0.0, action_key=None,
+                 record_phase: bool = False, task: str | None = None):
+        super().__init__(env, variation=variation, seed=seed, noise=noise, action_key=action_key,
+                         record_phase=record_phase)
         self.task = task if task is not None else getattr(self.env, "task", None)
         if self.task not in ROBOSUITE_TASKS:
             raise ValueError(
@@ -308,9 +122,9 @@ class RobosuiteExpert(ScriptedPolicy):
         return int(getattr(self.sim_env, "timestep", 0))
 
     def _reset_machine(self) -> None:
-        self.plan = ROBOSUITE_TASKS[self.task](self.sim_env)
-        self._obj_half_height = _half_height(self.sim_env, self.plan.obj)
+        self.plan: PickPlacePlan | None = None  # taken from the env (or built) at the episode's first action
         self.phase = REACH
+        self.action_phase = REACH
         self.phase_steps = 0
         self.pause_left = 0
         self.grip = -1.0
@@ -365,7 +179,19 @@ class RobosuiteExpert(ScriptedPolicy):
         return np.clip(2.0 * err, -1.0, 1.0), yaw_err
 
     # ------------------------------------------------------------------ act
+    def _ensure_plan(self, raw) -> None:
+        """The env's plan of this episode (built at its reset); an own one when the expert runs another task."""
+        if self.plan is not None:
+            return
+        plan = getattr(self.env, "task_plan", None)
+        if plan is None or getattr(self.env, "task", None) != self.task:
+            plan = build_plan(self.task, self.sim_env, raw)
+        self.plan = plan
+        self._obj_half_height = _half_height(self.sim_env, plan.obj)
+
     def _act(self, raw) -> np.ndarray:
+        self._ensure_plan(raw)
+        self.action_phase = self.phase
         plan, v, env = self.plan, self.variation, self.sim_env
         eef = np.asarray(raw["robot0_eef_pos"], dtype=np.float64)
         rot_eef = _quat2mat(raw["robot0_eef_quat"])

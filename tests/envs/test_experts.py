@@ -10,7 +10,10 @@ from torchrl.envs import InitTracker, TransformedEnv
 from torchrl_skills import keys
 from torchrl_skills.envs.collect import collect_episodes, rollout_episode
 from torchrl_skills.envs.experts import (
+    EXPERT_PHASE,
     OPERATOR_STYLES,
+    PHASE_NAMES,
+    TASK_ENVS,
     ExpertVariation,
     RobosuiteExpert,
     episode_seed,
@@ -137,7 +140,7 @@ def test_expert_variation_changes_behaviour(lift):
 
 
 def test_make_expert_errors():
-    door = RobosuiteEnv("Door", cameras=())
+    door = RobosuiteEnv("Door", cameras=(), object_state_layout="raw")
     try:
         with pytest.raises(ValueError, match="supported tasks.*robosuite/Lift"):
             make_expert(door)
@@ -148,6 +151,37 @@ def test_make_expert_errors():
     assert "robosuite/PickPlaceCan" in supported_tasks("robosuite")
     with pytest.raises(ValueError, match="unknown suite"):
         supported_tasks("libero")
+
+
+@pytest.mark.parametrize("task", sorted(TASK_ENVS))
+def test_variation_success_is_its_own(task):
+    env = RobosuiteEnv(task, cameras=(), seed=0)
+    try:
+        assert type(env.base_env).__name__ == TASK_ENVS[task] and env.task_plan.success is not None
+        expert = make_expert(env, seed=0)
+        env.set_seed(1)
+        expert.reset(1)
+        assert not bool(env.reset()[keys.SUCCESS])
+        ep = rollout_episode(env, expert, seed=1)
+        assert bool(ep["next", keys.SUCCESS][-1]), (task, ep.batch_size)
+        assert not bool(ep["next", keys.SUCCESS][:-1].any())
+        if task == "StackGreenOnRed":  # robosuite's own check (red on green) disagrees: the variation's check is used
+            assert not env.base_env._check_success()
+    finally:
+        env.close()
+
+
+def test_phase_recorded_with_actions(lift):
+    expert = make_expert(lift, seed=0, record_phase=True)
+    assert expert.out_keys == [keys.ACTION, EXPERT_PHASE]
+    ep = rollout_episode(lift, expert, seed=4)
+    phase = ep[EXPERT_PHASE]
+    assert phase.dtype == torch.int64 and phase.shape == ep.batch_size
+    names = [PHASE_NAMES[i] for i in phase.unique_consecutive().tolist()]
+    assert names[:4] == ["reach", "descend", "grasp", "lift"]
+    assert EXPERT_PHASE not in rollout_episode(lift, make_expert(lift, seed=0), seed=4, max_steps=3).keys(True)
+    custom = make_expert(lift, seed=0, record_phase=True).set_keys(phase=("labels", "phase"))
+    assert custom(lift.reset())["labels", "phase"].item() == PHASE_NAMES.index("reach")
 
 
 def test_set_keys_nested(lift):

@@ -7,10 +7,22 @@ import pytest
 
 from torchrl_skills import keys
 from torchrl_skills.envs import registry
-from torchrl_skills.envs.registry import TASKS, TaskSpec, get_task, list_tasks, make_env, register_task, task_index
+from torchrl_skills.envs.experts import TASK_ENVS, supported_tasks
+from torchrl_skills.envs.registry import (
+    PAPER_A_SUITE,
+    TASKS,
+    TaskSpec,
+    get_task,
+    list_tasks,
+    make_env,
+    register_task,
+    task_index,
+)
 
 ROBOSUITE = ["Lift", "Stack", "PickPlaceCan", "PickPlaceMilk", "PickPlaceBread", "PickPlaceCereal",
-             "NutAssemblySquare", "NutAssemblyRound", "Door"]
+             "NutAssemblySquare", "NutAssemblyRound", "Door",
+             "LiftHigh", "StackGreenOnRed", "PickPlaceCanToBreadBin", "PickPlaceMilkToCanBin"]
+HELD_OUT = ["LiftHigh", "StackGreenOnRed", "PickPlaceCanToBreadBin", "PickPlaceMilkToCanBin"]
 
 
 def test_robosuite_entries():
@@ -21,8 +33,20 @@ def test_robosuite_entries():
         assert spec.horizon > 0 and spec.language_instruction and spec.objects
         assert set(spec.splits) <= {"train", "test"}
     assert get_task("Lift") is get_task("robosuite/Lift")
-    assert [s.env_name for s in list_tasks(suite="robosuite", split="test")] == ["Lift", "PickPlaceCan"]
-    assert task_index("robosuite/Door", suite="robosuite") == 8
+    assert [s.env_name for s in list_tasks(suite="robosuite", split="test")] == HELD_OUT
+    assert task_index("robosuite/Door", suite="robosuite") == 8  # existing task ids are unchanged
+
+
+def test_paper_a_suite():
+    train, test = PAPER_A_SUITE["train"], PAPER_A_SUITE["test"]
+    assert len(train) + len(test) >= 12 and len(test) >= 4 and not set(train) & set(test)
+    assert [s.name for s in list_tasks(suite="robosuite", split="test", with_expert=True)] == test
+    assert [s.name for s in list_tasks(suite="robosuite", split="train", with_expert=True)] == train
+    assert set(train + test) <= set(supported_tasks("robosuite"))
+    assert "robosuite/Door" in [s.name for s in list_tasks(suite="robosuite", split="train")]
+    for name in test:  # held-out variations run in a training task's robosuite env
+        env_name = TASK_ENVS[get_task(name).env_name]
+        assert f"robosuite/{env_name}" in train
 
 
 def test_unknown_names_list_valid_ones():
@@ -31,7 +55,7 @@ def test_unknown_names_list_valid_ones():
     with pytest.raises(ValueError, match="valid suites"):
         list_tasks(suite="bullet")
     with pytest.raises(ValueError, match="not in list_tasks"):
-        task_index("robosuite/Lift", suite="robosuite", split="train")
+        task_index("robosuite/Lift", suite="robosuite", split="test")
 
 
 def test_task_spec_validation_and_register():
@@ -71,3 +95,8 @@ def test_make_env_robosuite():
         assert td[keys.TASK_ID].item() == 2
     finally:
         env.close()
+    door = make_env("robosuite/Door", cameras=(), seed=0)  # no slot layout: the spec builds it with the raw one
+    try:
+        assert door.object_state_layout == "raw" and door.reset()[keys.OBJECT_STATE].shape[-1] != 23
+    finally:
+        door.close()

@@ -17,7 +17,8 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_skills import keys
 from torchrl_skills.envs import _gl
-from torchrl_skills.envs.robosuite import RobosuiteEnv, RobosuiteWrapper, camera_keys
+from torchrl_skills.envs.experts import ROBOSUITE_TASKS, make_expert
+from torchrl_skills.envs.robosuite import OBJECT_STATE_SLOTS, RobosuiteEnv, RobosuiteWrapper, camera_keys
 from torchrl_skills.envs.shifts import CameraOrbit, ColorRandomizer
 
 SIZE = 48
@@ -58,7 +59,7 @@ def test_specs_and_keys(two_cam):
     assert td[keys.IMAGE].shape == (3, 32, 32) and td[keys.IMAGE].dtype == torch.uint8
     assert td[keys.WRIST_IMAGE].shape == (3, 32, 32)
     assert td[keys.STATE].shape == (9,) and td[keys.STATE].dtype == torch.float32
-    assert td[keys.OBJECT_STATE].shape == (10,)
+    assert td[keys.OBJECT_STATE].shape == (23,)  # the "slots" layout
     assert td[keys.SUCCESS].shape == (1,) and td[keys.SUCCESS].dtype == torch.bool
     assert td[keys.LANGUAGE] == "lift the red cube"
     assert keys.TASK_ID not in td.keys()
@@ -371,3 +372,85 @@ def test_action_noise_transform_reaches_the_simulator():
     env.close()
     assert torch.equal(action, torch.zeros(7))  # the recorded action stays the policy's
     assert moved > still + 1e-3  # the executed one was noisy
+
+
+def _slot(td, name):
+    return td[keys.OBJECT_STATE][..., OBJECT_STATE_SLOTS[name]].numpy().astype(np.float64)
+
+
+def test_object_state_slots_every_task():
+    for task in ROBOSUITE_TASKS:
+        env = RobosuiteEnv(task, cameras=(), seed=0)
+        try:
+            td = env.reset()
+            assert td[keys.OBJECT_STATE].shape == (23,) and td[keys.OBJECT_STATE].dtype == torch.float32, task
+            assert env.observation_spec[keys.OBJECT_STATE].shape == (23,)
+            raw, obj = env.raw_obs, env.task_plan.obj
+            np.testing.assert_allclose(_slot(td, "object_pos"), raw[f"{obj}_pos"], atol=1e-6)
+            np.testing.assert_allclose(_slot(td, "object_quat"), raw[f"{obj}_quat"], atol=1e-6)
+            np.testing.assert_allclose(_slot(td, "object_to_eef"), raw[f"{obj}_pos"] - raw["robot0_eef_pos"], atol=1e-6)
+            np.testing.assert_allclose(_slot(td, "target_to_object"), _slot(td, "target_pos") - _slot(td, "object_pos"),
+                                       atol=1e-5)
+            assert not bool(td[keys.SUCCESS]), task
+        finally:
+            env.close()
+
+
+def test_object_state_slot_meanings():
+    # Lift: the target is the cube's start + (0, 0, lift height), fixed while the cube moves
+    lift = RobosuiteEnv("Lift", cameras=(), seed=0)
+    expert = make_expert(lift, seed=0)
+    lift.set_seed(3)
+    expert.reset(3)
+    td = lift.reset()
+    start = lift.raw_obs["cube_pos"].copy()
+    np.testing.assert_allclose(_slot(td, "target_pos"), start + np.array([0, 0, 0.10]), atol=1e-6)
+    np.testing.assert_array_equal(_slot(td, "second_pos"), np.zeros(3))
+    rollout = lift.rollout(60, expert, auto_reset=False, tensordict=td)
+    lift.close()
+    final = rollout["next"][-1]
+    np.testing.assert_allclose(_slot(final, "target_pos"), start + np.array([0, 0, 0.10]), atol=1e-6)
+    assert float(_slot(final, "object_pos")[2]) > start[2] + 0.03  # the cube moved, the target did not
+    # Stack: the second object is the other cube, the target is on top of it; StackGreenOnRed swaps them
+    for task, (obj, other) in {"Stack": ("cubeA", "cubeB"), "StackGreenOnRed": ("cubeB", "cubeA")}.items():
+        env = RobosuiteEnv(task, cameras=(), seed=0)
+        try:
+            td, raw = env.reset(), env.raw_obs
+            np.testing.assert_allclose(_slot(td, "object_pos"), raw[f"{obj}_pos"], atol=1e-6)
+            np.testing.assert_allclose(_slot(td, "second_pos"), raw[f"{other}_pos"], atol=1e-6)
+            np.testing.assert_allclose(_slot(td, "second_quat"), raw[f"{other}_quat"], atol=1e-6)
+            target = _slot(td, "target_pos")
+            np.testing.assert_allclose(target[:2], raw[f"{other}_pos"][:2], atol=1e-6)
+            assert 0.04 < target[2] - raw[f"{other}_pos"][2] < 0.06
+        finally:
+            env.close()
+
+
+def test_object_state_raw_layout_and_errors():
+    # a wrapper closes the robosuite env it wraps when it is collected: this test has its own
+    raw_env = RobosuiteEnv("Lift", cameras=(), seed=0, object_state_layout="raw")
+    try:
+        check_env_specs(raw_env)
+        td = raw_env.reset()
+        assert td[keys.OBJECT_STATE].shape == (10,)
+        np.testing.assert_array_equal(td[keys.OBJECT_STATE].numpy(), raw_env.raw_obs["object-state"].astype(np.float32))
+        with pytest.raises(ValueError, match=r"object_state_layout must be one of \['slots', 'raw'\]"):
+            RobosuiteWrapper(raw_env.base_env, object_state_layout="named")
+        with pytest.raises(ValueError, match="variations of 'Lift': .*'LiftHigh'"):
+            RobosuiteWrapper(raw_env.base_env, task="StackGreenOnRed")
+    finally:
+        raw_env.close()
+    with pytest.raises(ValueError, match=r"object_state_layout must be one of \['slots', 'raw'\], got 'flat'"):
+        RobosuiteEnv("Lift", cameras=(), object_state_layout="flat")
+    with pytest.raises(ValueError, match="no object-state slot layout.*object_state_layout='raw'"):
+        RobosuiteEnv("Door", cameras=())
+
+
+def test_variation_env_specs():
+    env = RobosuiteEnv("LiftHigh", cameras=(), seed=0)
+    try:
+        check_env_specs(env)
+        assert env.task == "LiftHigh" and type(env.base_env).__name__ == "Lift"
+        assert env.horizon == 130 and env.language_instruction == "lift the red cube high above the table"
+    finally:
+        env.close()
