@@ -69,7 +69,7 @@ def test_check_env_specs_with_transforms():
         td = tenv.rollout(2)
         assert td[keys.IMAGE].shape == (2, 3, 16, 16) and td[keys.IMAGE].dtype == torch.float32
         assert td[keys.WRIST_IMAGE].shape == (2, 3, 16, 16)
-        assert td["observation", "proprio"].shape == (2, 19)
+        assert td["observation", "proprio"].shape == (2, 9 + 23)  # proprio + the 23-d slot object state
         assert 0.0 <= td[keys.IMAGE].min() and td[keys.IMAGE].max() <= 1.0
     finally:
         tenv.close()

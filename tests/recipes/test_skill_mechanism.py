@@ -1,0 +1,66 @@
+"""Paper A's mechanism, on real robosuite demos: the skills are used, and they match the expert's phases.
+
+A short pretraining (the cpu preset's model, a few hundred steps) on scripted demos of three tasks. With the
+default (DEPS's Markov compressed) subpolicy, q commits to skills, π^A needs z, and the segmentation agrees with
+the expert phases far better than a random segmentation with the same segment lengths. With the paper's LSTM
+subpolicy (the pre-issue default), π^A reads the phase from the proprio history and ignores z: q stays near
+uniform and the z ablations change nothing (degenerate mode (ii) of §3.5). Both directions are asserted, so the
+checks can be seen to fail on the broken model.
+"""
+import pytest
+import torch
+
+from torchrl_skills.recipes import pretrain_skills
+from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig
+
+TASKS = ["robosuite/Lift", "robosuite/Stack", "robosuite/PickPlaceCan"]
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    from torchrl_skills.envs.collect import collect_dataset
+
+    root = tmp_path_factory.mktemp("mechanism") / "demos"
+    collect_dataset(root, TASKS, 4, cameras=(), seed=0, horizon=300, progress=False)
+    return root
+
+
+def _pretrain(root, run_dir, **model_overrides):
+    cfg = pretrain_skills.cpu()
+    cfg.data = DataConfig(root=str(root), batch_size=4, tasks=TASKS)
+    cfg.optim = OptimConfig(epochs=80, lr=2e-3, checkpoint_every=80, grad_clip=1.0, num_threads=1, seed=0)
+    cfg.log = LogConfig(run_dir=str(run_dir), backend="none")
+    cfg.segmentation_demos = 0
+    for name, value in model_overrides.items():
+        setattr(cfg.model, name, value)
+    cfg.model.__post_init__()
+    return pretrain_skills.main(cfg)["segments"]
+
+
+def _checks(seg, log_k):
+    mech, vp = seg["mechanism"], seg["vs_phases"]
+    return {
+        "posterior under log K": mech["posterior_entropy"] < 0.85 * log_k,
+        "zeroing z hurts": mech["delta_zero_z"] > 0.5,
+        "another skill's z hurts": mech["delta_swap_skill"] > 0.5,
+        "NMI beats random": vp["nmi"] > vp["random_nmi_mean"] + 3 * max(vp["random_nmi_std"], 0.01),
+    }
+
+
+def test_markov_subpolicy_uses_skills_that_match_the_phases(demos, tmp_path):
+    torch.manual_seed(0)
+    seg = _pretrain(demos, tmp_path / "markov")
+    checks = _checks(seg, seg["mechanism"]["log_k"])
+    assert all(checks.values()), (checks, seg["mechanism"], seg["vs_phases"])
+
+
+def test_lstm_subpolicy_fails_the_mechanism_checks(demos, tmp_path):
+    """The broken version: the paper's LSTM π^A (the pre-issue cpu default) with the old learned q std. Its q
+    stays near uniform and z does not matter. Its argmax segmentation still beats a random one on NMI (the
+    bidirectional q tracks the phase even while it is near uniform), so NMI alone does not reveal the degenerate
+    model here: the entropy and the z ablations do."""
+    torch.manual_seed(0)
+    seg = _pretrain(demos, tmp_path / "lstm", subpolicy="lstm", subpolicy_mlp=(128,), q_scale="learned")
+    checks = _checks(seg, seg["mechanism"]["log_k"])
+    failed = [name for name in ("posterior under log K", "zeroing z hurts", "another skill's z hurts") if not checks[name]]
+    assert len(failed) == 3, (checks, seg["mechanism"], seg["vs_phases"])
