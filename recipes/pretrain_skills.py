@@ -171,35 +171,53 @@ def posterior_skill_sequences(model, batch) -> list[torch.Tensor]:
     return [idx[b, : int(n)] for b, n in enumerate(lengths)]
 
 
-def segmentation_report(model, ds, run_dir: Path, num_demos: int, name: str = "segmentation.png") -> dict:
-    """Segment up to ``num_demos`` demos (spread over tasks) with q, plot them and return segment statistics."""
+def segmentation_report(model, ds, run_dir: Path, num_demos: int, name: str = "segmentation.png", *,
+                        tolerance: int = 3, n_random: int = 100) -> dict:
+    """Segment every demo of ``ds`` with q, plot up to ``num_demos`` of them and return segment statistics.
+
+    When the demos carry the expert's phases (``keys.EXPERT_PHASE``, as scripted robosuite demos do), the
+    segmentation is scored against them (:func:`~torchrl_skills.evaluation.segmentation.score_segmentation`:
+    NMI, boundary precision / recall / F1 within ±``tolerance`` steps, the same scores of ``n_random`` random
+    segmentations with the same segment lengths, skills per task) under ``"vs_phases"``, and the phases are drawn
+    under the skills. ``"mechanism"`` holds :func:`~torchrl_skills.evaluation.mechanism.skill_mechanism`.
+    """
+    from torchrl_skills.evaluation.mechanism import skill_mechanism
     from torchrl_skills.evaluation.metrics import segment_statistics
     from torchrl_skills.evaluation.plots import plot_skill_segmentation
+    from torchrl_skills.evaluation.segmentation import score_segmentation
 
     model.eval()
-    all_seqs, titles, frames = [], [], []
-    loader = ds.episode_loader(batch_size=8, shuffle=False)
-    for batch in loader:
-        all_seqs += posterior_skill_sequences(model, batch)
-        names = {t["task_id"]: t["name"] for t in ds.metadata["tasks"]}
-        titles += [f"{names.get(int(t), t)} (demo {int(e)})" for t, e in zip(batch[keys.TASK_ID][:, 0, 0], batch[keys.EPISODE][:, 0])]
+    all_seqs, titles, frames, phases, task_ids = [], [], [], [], []
+    names = {t["task_id"]: t["name"] for t in ds.metadata["tasks"]}
+    for batch in ds.episode_loader(batch_size=8, shuffle=False):
+        seqs = posterior_skill_sequences(model, batch)
+        all_seqs += seqs
+        ids = batch[keys.TASK_ID][:, 0].reshape(-1).tolist()
+        task_ids += [names.get(int(t), str(t)) for t in ids]
+        titles += [f"{names.get(int(t), t)} (demo {int(e)})" for t, e in zip(ids, batch[keys.EPISODE][:, 0])]
+        if keys.EXPERT_PHASE in batch.keys(True):
+            phases += [batch[keys.EXPERT_PHASE][b, : len(s)] for b, s in enumerate(seqs)]
         if keys.IMAGE in batch.keys(True):
-            mask = batch[keys.MASK]
-            frames += [batch[keys.IMAGE][b, : int(mask[b].sum())] for b in range(batch.shape[0])]
+            frames += [batch[keys.IMAGE][b, : len(s)] for b, s in enumerate(seqs)]
     stats = segment_statistics(all_seqs, num_skills=model.config.num_skills)
+    if phases:
+        stats["vs_phases"] = score_segmentation(all_seqs, phases, model.config.num_skills, tolerance=tolerance,
+                                                task_ids=task_ids, n_random=n_random)
+    stats["mechanism"] = skill_mechanism(model, ds.episode_loader(batch_size=8, shuffle=False))
     if num_demos:
         # one demo per task first, then fill up
         order, seen = [], set()
-        for i, t in enumerate(titles):
-            task = t.split(" (")[0]
-            if task not in seen:
-                seen.add(task)
+        for i, t in enumerate(task_ids):
+            if t not in seen:
+                seen.add(t)
                 order.append(i)
         order += [i for i in range(len(titles)) if i not in order]
         pick = order[:num_demos]
         plot_skill_segmentation(
             [all_seqs[i] for i in pick], run_dir / name, titles=[titles[i] for i in pick],
             frames=[frames[i] for i in pick] if frames else None, num_skills=model.config.num_skills,
+            phases=[phases[i] for i in pick] if phases else None,
+            phase_names=ds.metadata.get("expert_phases") if phases else None,
         )
     return stats
 

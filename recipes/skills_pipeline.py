@@ -1,17 +1,20 @@
-"""Paper A end to end on robosuite: collect demos → pretrain skills → finetune on a held-out task → BC baselines.
+"""Paper A end to end on robosuite: collect demos → pretrain skills and BC → finetune on held-out tasks → Table 1.
 
-``torchrl-skills skills-pipeline --preset cpu``
+``torchrl-skills skills-pipeline --preset cpu`` (about 25 min on 2 cores) or ``--preset table1`` (the full
+Table-1 protocol at CPU scale, <= 150 min).
 
-1. Collects scripted-expert demos (torchrl_skills.envs.experts) of the pretraining tasks and of one held-out task
-   into one :class:`~torchrl_skills.data.DemoDataset` (skipped when the dataset is already there).
-2. Pretrains the skill model and the multitask BC policy on the pretraining tasks (once, or once per seed).
-3. For each seed, finetunes on the held-out task: parameterized skills, BC from its pretraining, and BC without
+1. Collects scripted-expert demos (torchrl_skills.envs.experts) of the pretraining tasks and of the held-out tasks
+   into one :class:`~torchrl_skills.data.DemoDataset`, with the task-agnostic slot object state and the expert's
+   phase per step (skipped when the dataset is already there).
+2. Pretrains the skill model and the multitask BC policy on the pretraining tasks (once, or once per seed), with
+   checkpoints at the pretraining sizes (PT) of ``pretrain_epochs``.
+3. For each seed, held-out task and PT, finetunes: parameterized skills, BC from its pretraining, and BC without
    pretraining ("BC (untrained)"), evaluating R closed-loop rollouts in the real env every ``eval.every`` epochs.
-4. Writes ``results.csv`` (method × task × seed × epoch), ``results.md`` (Table-1-style: mean success over seeds
-   and evaluated epochs, T-CV where there are several held-out tasks, S-CV across seeds), ``success_curve.png``
-   (Figure 1) and ``segmentation.png`` (Figure 2: argmax q(k_t) over demos of every task).
-
-Every stage resumes from its own checkpoints, so re-running a killed pipeline continues where it stopped.
+   Each (seed, task, method, PT) cell has its own run directory and is reused when rerun.
+4. Writes ``results.csv`` (method × task × seed × epoch), ``results.md`` (Table 1: per-task success, mean, T-CV,
+   S-CV with bootstrap 95 % intervals, the paired test of skills against BC, the segmentation scores against the
+   expert phases and the mechanism checks), ``success_curve.png`` (Figure 1) and ``segmentation.png`` (Figure 2:
+   argmax q(k_t) over demos of every task, expert phases underneath).
 
 Reference:
     Gupta et al., "Learning Parameterized Skills from Demonstrations", NeurIPS 2025, §4 (protocol), Table 1,
@@ -41,26 +44,33 @@ from torchrl_skills.utils.training import DataConfig, EvalConfig, LogConfig, Opt
 log = logging.getLogger(__name__)
 
 
+def _suite(split: str) -> list[str]:
+    from torchrl_skills.envs.registry import PAPER_A_SUITE
+
+    return list(PAPER_A_SUITE[split])
+
+
 @dataclass
 class CollectConfig:
     """Scripted-expert demo collection."""
 
-    train_tasks: list[str] = field(default_factory=lambda: ["Stack", "PickPlaceCan", "PickPlaceMilk"])
-    """robosuite pretraining tasks (names in torchrl_skills.envs.registry)."""
-    heldout_task: str = "Lift"
-    """The unseen task to finetune and evaluate on."""
+    train_tasks: list[str] = field(default_factory=lambda: _suite("train"))
+    """robosuite pretraining tasks (names in torchrl_skills.envs.registry; default: the suite's 8 train tasks)."""
+    heldout_tasks: list[str] = field(default_factory=lambda: _suite("test"))
+    """The unseen tasks, finetuned and evaluated one at a time (default: the suite's 4 held-out variations)."""
     demos_per_task: int = 10
-    """Successful expert demos collected per task (pretraining tasks and the held-out task)."""
+    """Successful expert demos collected per task (pretraining and held-out tasks)."""
     heldout_demos: int = 0
-    """Finetune on the first N demos of the held-out task (0 = all of them)."""
+    """Finetune on the first N demos of each held-out task (0 = all of them)."""
     horizon: int = 300
     """Step limit of a collection episode (failed ones are dropped)."""
     cameras: list[str] = field(default_factory=list)
     """Cameras rendered into the demos (empty = state only)."""
     image_size: int = 48
     """Rendered image size."""
-    object_state_dim: int = 23
-    """object_state zero-padded to this width (Lift 10, PickPlace* 14, Stack 23)."""
+    object_state_layout: str = "slots"
+    """"slots": the task-agnostic 23-d object state (same slot = same meaning in every task); "raw": robosuite's
+    own per-task vector zero-padded to 23."""
     variation: str = "default"
     """Expert variation: "default", "diverse" or a style name (torchrl_skills.envs.experts.variations)."""
     noise: float = 0.0
@@ -70,22 +80,31 @@ class CollectConfig:
 
     def __post_init__(self):
         self.train_tasks = list(self.train_tasks)
+        self.heldout_tasks = list(self.heldout_tasks)
         self.cameras = list(self.cameras)
         if not self.train_tasks:
             raise ValueError("collect.train_tasks is empty; give at least one pretraining task")
-        if self.heldout_task in self.train_tasks:
-            raise ValueError(f"collect.heldout_task {self.heldout_task!r} is also a pretraining task")
+        if not self.heldout_tasks:
+            raise ValueError("collect.heldout_tasks is empty; give at least one held-out task")
+        both = sorted(set(self.heldout_tasks) & set(self.train_tasks))
+        if both:
+            raise ValueError(f"collect.heldout_tasks {both} are also pretraining tasks")
         if self.demos_per_task < 1:
             raise ValueError(f"collect.demos_per_task must be >= 1, got {self.demos_per_task}")
         if not 0 <= self.heldout_demos <= self.demos_per_task:
             raise ValueError(
                 f"collect.heldout_demos must be in [0, demos_per_task={self.demos_per_task}], got {self.heldout_demos}"
             )
+        if self.object_state_layout not in ("slots", "raw"):
+            raise ValueError(f"collect.object_state_layout must be 'slots' or 'raw', got {self.object_state_layout!r}")
+
+
+METHODS = ("skills", "bc", "bc_untrained")
 
 
 @dataclass
 class SkillsPipelineConfig:
-    """skills-pipeline: demos → skills vs BC on a held-out task, over seeds."""
+    """skills-pipeline: demos → skills vs BC on held-out tasks, over seeds (Paper A's Table-1 protocol)."""
 
     run_dir: str = "runs/skills-pipeline"
     """Everything goes under this directory (demos/, stage run dirs, results)."""
@@ -99,10 +118,13 @@ class SkillsPipelineConfig:
     """BC policy config (same encoder inputs as the skill model)."""
     skill_loss: SkillLossConfig = field(default_factory=SkillLossConfig)
     """Pretraining loss weights."""
-    finetune_loss: SkillLossConfig = field(default_factory=lambda: SkillLossConfig(kl_k_weight=0.0, kl_z_weight=0.0))
-    """Finetuning loss weights (DEPS: KL weights 0)."""
+    finetune_loss: SkillLossConfig = field(default_factory=lambda: SkillLossConfig(kl_k_weight=0.0, kl_z_weight=0.0, norm_weight=0.0))
+    """Finetuning loss weights (DEPS: KL weights 0, no norm penalty)."""
     pretrain: OptimConfig = field(default_factory=lambda: OptimConfig(epochs=20, checkpoint_every=5))
     """Pretraining epochs/lr (both methods)."""
+    pretrain_epochs: list[int] = field(default_factory=list)
+    """Pretraining-set sizes of Table 1 (PT): finetune from the pretraining checkpoints of these epochs (each must
+    be a checkpoint epoch); empty = the last checkpoint only."""
     finetune: OptimConfig = field(default_factory=lambda: OptimConfig(epochs=20, checkpoint_every=5))
     """Finetuning epochs/lr (all methods)."""
     pretrain_batch_size: int = 3
@@ -113,96 +135,144 @@ class SkillsPipelineConfig:
     """Seeds (paper: 95, 96, 97)."""
     pretrain_per_seed: bool = True
     """Pretrain once per seed (paper); False pretrains once with the first seed and varies only finetuning."""
-    methods: list[str] = field(default_factory=lambda: ["skills", "bc", "bc_untrained"])
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
     """Which methods to run."""
     eval: EvalConfig = field(default_factory=EvalConfig)
-    """Closed-loop evaluation (task is set to the held-out task)."""
+    """Closed-loop evaluation (task set to each held-out task; max_steps capped by the task's horizon)."""
+    compare: list[str] = field(default_factory=lambda: ["skills", "bc"])
+    """The two methods of the paired test (over (task, seed) cells, at each PT)."""
+    bootstrap: int = 2000
+    """Bootstrap resamples of the 95 % intervals (seeds within task, rollouts within cell)."""
     log_backend: str = "wandb"
     """Logger of every stage: "wandb" (offline), "csv" or "none"."""
 
     def __post_init__(self):
         self.seeds = [int(s) for s in self.seeds]
         self.methods = list(self.methods)
+        self.pretrain_epochs = [int(e) for e in self.pretrain_epochs]
+        self.compare = list(self.compare)
         if not self.seeds:
             raise ValueError("seeds is empty")
-        bad = sorted(set(self.methods) - {"skills", "bc", "bc_untrained"})
+        bad = sorted(set(self.methods) - set(METHODS))
         if bad:
-            raise ValueError(f"unknown methods {bad}; valid: skills, bc, bc_untrained")
+            raise ValueError(f"unknown methods {bad}; valid: {', '.join(METHODS)}")
+        if len(self.compare) != 2 or not set(self.compare) <= set(METHODS):
+            raise ValueError(f"compare must name two of {METHODS}, got {self.compare}")
+        for e in self.pretrain_epochs:
+            if e < 1 or e > self.pretrain.epochs or (e % self.pretrain.checkpoint_every and e != self.pretrain.epochs):
+                raise ValueError(
+                    f"pretrain_epochs: {e} is not a pretraining checkpoint (epochs {self.pretrain.epochs}, "
+                    f"checkpoint_every {self.pretrain.checkpoint_every})"
+                )
         if self.log_backend not in ("wandb", "csv", "none"):
             raise ValueError(f"log_backend must be 'wandb', 'csv' or 'none', got {self.log_backend!r}")
 
 
-def _cpu_sizes(num_tasks: int, obj: int):
-    skill = _cpu_model(num_tasks=num_tasks, object_state_dim=obj)
+def _cpu_sizes(num_tasks: int):
+    skill = _cpu_model(num_tasks=num_tasks, object_state_dim=23)
     return skill, BCModelConfig.like(skill)
 
 
 def smoke() -> SkillsPipelineConfig:
-    """About a minute: 2 tiny tasks' demos, 1 seed... for tests (real robosuite collection, state only)."""
+    """About a minute: 1 demo of Stack, 1 of Lift held out, tiny models, 1 seed, 1 short rollout (for tests)."""
     skill = _smoke_model(num_tasks=2)
     return SkillsPipelineConfig(
         run_dir="runs/smoke/skills-pipeline",
-        collect=CollectConfig(train_tasks=["Stack"], heldout_task="Lift", demos_per_task=1, horizon=200),
+        collect=CollectConfig(train_tasks=["Stack"], heldout_tasks=["Lift"], demos_per_task=1, horizon=200),
         skill_model=skill, bc_model=BCModelConfig.like(skill),
         pretrain=OptimConfig(epochs=1, lr=1e-3, checkpoint_every=1), finetune=OptimConfig(epochs=1, lr=1e-3, checkpoint_every=1),
         pretrain_batch_size=2, finetune_batch_size=1, seeds=[95], pretrain_per_seed=False,
-        eval=EvalConfig(num_rollouts=1, max_steps=5, cameras=[], object_state_dim=23, every=1),
-        log_backend="none",
+        eval=EvalConfig(num_rollouts=1, max_steps=5, cameras=[], object_state_dim=0, every=1),
+        bootstrap=200, log_backend="none",
     )
 
 
 def cpu() -> SkillsPipelineConfig:
-    """10-20 min on a 2-core CPU (8.5 min measured at load 5, 19 min at load 11): state features (proprio + padded object state + task id), Lift held out.
-
-    Collect 12 demos each of Stack / PickPlaceCan / PickPlaceMilk (pretraining) and Lift (held out); pretrain each
-    method once (30 epochs), finetune on Lift with 3 seeds (150 epochs = 900 steps of batch 2), 6 rollouts
-    (<= 100 steps) after finetuning epochs 50, 100 and 150. GMM std floor 0.05 (see BCModelConfig.min_scale).
-    """
-    skill, bc = _cpu_sizes(num_tasks=4, obj=23)
+    """About 25 min on a 2-core CPU: state features (proprio + slot object state + task id), the suite's 8
+    pretraining tasks (10 demos each) and 2 held-out variations (LiftHigh, PickPlaceCanToBreadBin; 10 demos each).
+    Pretrain each method once (40 epochs), finetune on each held-out task with 3 seeds (80 epochs of batch 2),
+    20 rollouts after the last epoch. GMM std floor 0.05 (see BCModelConfig.min_scale)."""
+    train = _suite("train")
+    held = ["robosuite/LiftHigh", "robosuite/PickPlaceCanToBreadBin"]
+    skill, bc = _cpu_sizes(num_tasks=len(train) + len(held))
     return SkillsPipelineConfig(
         run_dir="runs/skills-pipeline",
-        collect=CollectConfig(demos_per_task=12, horizon=300),
+        collect=CollectConfig(train_tasks=train, heldout_tasks=held, demos_per_task=10, horizon=400),
         skill_model=skill, bc_model=bc,
-        pretrain=OptimConfig(epochs=30, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
-        finetune=OptimConfig(epochs=150, lr=3e-3, checkpoint_every=50, grad_clip=1.0, num_threads=1),
+        pretrain=OptimConfig(epochs=40, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
+        finetune=OptimConfig(epochs=80, lr=3e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1),
         pretrain_batch_size=4, finetune_batch_size=2, seeds=[95, 96, 97], pretrain_per_seed=False,
-        eval=EvalConfig(num_rollouts=6, max_steps=100, cameras=[], object_state_dim=23, every=50),
+        eval=EvalConfig(num_rollouts=20, max_steps=400, cameras=[], object_state_dim=0, every=80),
     )
+
+
+def table1() -> SkillsPipelineConfig:
+    """Paper A's Table-1 protocol at CPU scale (budget <= 150 min on 2 cores): the 12-task suite (8 pretraining
+    tasks x 16 demos, 4 held-out variations x 10 demos), 3 seeds each pretrained separately, two pretraining sizes
+    (PT = 20 and 40 epochs), finetuning per held-out task, 20 rollouts after finetuning epochs 40 and 80."""
+    cfg = cpu()
+    cfg.run_dir = "runs/skills-table1"
+    cfg.collect.heldout_tasks = _suite("test")
+    cfg.collect.demos_per_task = 16
+    cfg.collect.heldout_demos = 10
+    skill, bc = _cpu_sizes(num_tasks=len(cfg.collect.train_tasks) + len(cfg.collect.heldout_tasks))
+    cfg.skill_model, cfg.bc_model = skill, bc
+    cfg.pretrain_per_seed = True
+    cfg.pretrain_epochs = [20, 40]
+    cfg.eval.every = 40
+    return cfg
+
+
+def cpu_pixels() -> SkillsPipelineConfig:
+    """The cpu preset with pixels: two 64-px cameras (agentview + wrist) through the small conv encoder, plus the
+    proprio and task id (no object state): what pixels cost and score at CPU scale."""
+    cfg = cpu()
+    cfg.run_dir = "runs/skills-pipeline-pixels"
+    cfg.collect.cameras = ["agentview", "robot0_eye_in_hand"]
+    cfg.collect.image_size = 64
+    cfg.skill_model = _model_config(**{**dataclasses.asdict(cfg.skill_model), "image_keys": (keys.IMAGE, keys.WRIST_IMAGE),
+                                       "camera": "conv", "camera_dim": 32, "object_state_dim": 0})
+    cfg.bc_model = BCModelConfig.like(cfg.skill_model)
+    cfg.eval.cameras = list(cfg.collect.cameras)
+    cfg.eval.image_size = 64
+    return cfg
 
 
 def paper() -> SkillsPipelineConfig:
     """Paper A's sizes and protocol (GPU): two 128-px cameras, ResNet-18, 1024-wide nets, 50 demos per task,
-    20 + 20 epochs, 3 seeds pretrained separately, 20 rollouts of <= 600 steps after every finetuning epoch."""
+    20 + 20 epochs (PT 5 and 20), 3 seeds pretrained separately, 20 rollouts of <= 600 steps after every
+    finetuning epoch."""
+    n = len(_suite("train")) + len(_suite("test"))
     return SkillsPipelineConfig(
-        collect=CollectConfig(demos_per_task=50, horizon=600, cameras=["agentview", "robot0_eye_in_hand"],
-                              image_size=128, variation="diverse"),
-        skill_model=_model_config(num_tasks=4), bc_model=BCModelConfig(num_tasks=4),
-        pretrain=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        collect=CollectConfig(demos_per_task=50, horizon=600,
+                              cameras=["agentview", "robot0_eye_in_hand"], image_size=128, variation="diverse"),
+        skill_model=_model_config(num_tasks=n, object_state_dim=0), bc_model=BCModelConfig(num_tasks=n),
+        pretrain=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"), pretrain_epochs=[5, 20],
         finetune=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
         eval=EvalConfig(num_rollouts=20, max_steps=600, image_size=128, every=1),
     )
 
 
-PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
+PRESETS = {"smoke": smoke, "cpu": cpu, "table1": table1, "cpu-pixels": cpu_pixels, "paper": paper}
 
 
 # ----------------------------------------------------------------------------- stage 1: demos
 def collect_demos(cfg: CollectConfig, root: Path) -> dict:
     """Collect the demos of every task into ``root`` with :func:`torchrl_skills.envs.collect.collect_dataset`.
 
-    One dataset (one task table, task names = registry names such as ``"robosuite/Lift"``), ``demos_per_task``
-    successful expert episodes of each pretraining task and of the held-out task. A finished collection with the
-    same settings is reused; an interrupted one is resumed.
+    One dataset (one task table, task names = registry names such as ``"robosuite/Lift"``): ``demos_per_task``
+    successful expert episodes of each task, with the expert's phase per step. A finished collection with the same settings is reused; an interrupted one is
+    resumed.
     """
     from torchrl_skills.envs.collect import collect_dataset
 
-    tasks = [_registry_name(t) for t in cfg.train_tasks + [cfg.heldout_task]]
     start = time.time()
-    out = collect_dataset(
-        root, tasks, cfg.demos_per_task, cameras=tuple(cfg.cameras), image_size=cfg.image_size, noise=cfg.noise,
-        variation=None if cfg.variation == "default" else cfg.variation, seed=cfg.seed, horizon=cfg.horizon,
-        object_state_dim=cfg.object_state_dim, resume=True,
-    )
+    kw = dict(cameras=tuple(cfg.cameras), image_size=cfg.image_size, noise=cfg.noise,
+              variation=None if cfg.variation == "default" else cfg.variation, seed=cfg.seed, horizon=cfg.horizon,
+              object_state_layout=cfg.object_state_layout, object_state_dim=23 if cfg.object_state_layout == "raw" else None,
+              resume=True)
+    tasks = [_registry_name(t) for t in cfg.train_tasks + cfg.heldout_tasks]
+    out = collect_dataset(root, tasks, cfg.demos_per_task, **kw)
     out["wall_time_s"] = round(time.time() - start, 1)
     return out
 
@@ -213,16 +283,22 @@ def _registry_name(task: str) -> str:
     return get_task(task).name
 
 
+def _short(task: str) -> str:
+    return task.split("/", 1)[-1]
+
+
 # ----------------------------------------------------------------------------- stages 2-4
-def _eval_cfg(cfg: SkillsPipelineConfig) -> EvalConfig:
+def _eval_cfg(cfg: SkillsPipelineConfig, task: str) -> EvalConfig:
     from torchrl_skills.envs.registry import get_task
 
+    spec = get_task(task)
     ev = copy.deepcopy(cfg.eval)
-    ev.task = get_task(cfg.collect.heldout_task).name
-    ev.dataset_task = ev.task
+    ev.task = spec.name
+    ev.dataset_task = spec.name
     ev.cameras = list(cfg.collect.cameras)
     ev.image_size = cfg.collect.image_size
-    ev.object_state_dim = cfg.collect.object_state_dim
+    ev.object_state_dim = 23 if cfg.collect.object_state_layout == "raw" else 0
+    ev.max_steps = min(ev.max_steps, spec.horizon)
     return ev
 
 
@@ -232,10 +308,15 @@ def _optim(o: OptimConfig, seed: int) -> OptimConfig:
     return o
 
 
+def _label(method: str, pt: int, pts: list[int]) -> str:
+    return method if method == "bc_untrained" or len(pts) <= 1 else f"{method}@PT{pt}"
+
+
 def main(cfg: SkillsPipelineConfig) -> dict:
-    """Run the whole pipeline; returns the Table-1-style summary per method and the paths of the outputs."""
-    from torchrl_skills.evaluation.metrics import ResultsTable
+    """Run the whole protocol; returns the Table-1 summary per method (with 95 % intervals), the paired test, the
+    segmentation scores and the paths of the outputs."""
     from torchrl_skills.evaluation.plots import plot_success_curve
+    from torchrl_skills.evaluation.metrics import ResultsTable
 
     start = time.time()
     run = Path(cfg.run_dir)
@@ -247,16 +328,19 @@ def main(cfg: SkillsPipelineConfig) -> dict:
         collected = {"root": str(demos), "collected": False}
     else:
         demos = run / "demos"
+        log.info("skills-pipeline stage 1/4: collecting demos into %s", demos)
         collected = collect_demos(cfg.collect, demos)
         collected["collected"] = True
     timings["collect_s"] = round(time.time() - t0, 1)
     data = lambda tasks, bs, n=0: DataConfig(  # noqa: E731
         root=str(demos), tasks=[_registry_name(t) for t in tasks], batch_size=bs, num_demos=n)
-    held = _registry_name(cfg.collect.heldout_task)
-    ev = _eval_cfg(cfg)
+    held = [_registry_name(t) for t in cfg.collect.heldout_tasks]
     pre_seeds = cfg.seeds if cfg.pretrain_per_seed else cfg.seeds[:1]
+    pts = cfg.pretrain_epochs or [cfg.pretrain.epochs]
 
     # --- pretraining
+    log.info("skills-pipeline stage 2/4: pretraining %s on %d tasks, seeds %s",
+             [m for m in cfg.methods if m != "bc_untrained"], len(cfg.collect.train_tasks), pre_seeds)
     pre = {"skills": {}, "bc": {}}
     t0 = time.time()
     for seed in pre_seeds:
@@ -277,52 +361,66 @@ def main(cfg: SkillsPipelineConfig) -> dict:
             pre["bc"][seed] = train_bc.main(bc)
     timings["pretrain_s"] = round(time.time() - t0, 1)
 
-    # --- finetuning + evaluation
+    # --- finetuning + evaluation, one cell per (seed, task, method, PT); a finished cell is reused
     table = ResultsTable()
-    finetune_out: dict = {m: {} for m in cfg.methods}
+    finetune_out: dict = {}
     t0 = time.time()
-    for seed in cfg.seeds:
+    cells = [(seed, task, m, pt) for seed in cfg.seeds for task in held for m in cfg.methods
+             for pt in (pts if m != "bc_untrained" else [0])]
+    log.info("skills-pipeline stage 3/4: %d finetuning cells (%d seeds x %d tasks), %d rollouts per evaluation",
+             len(cells), len(cfg.seeds), len(held), cfg.eval.num_rollouts)
+    for i, (seed, task, method, pt) in enumerate(cells):
         pseed = seed if cfg.pretrain_per_seed else pre_seeds[0]
-        if "skills" in cfg.methods:
+        ev = _eval_cfg(cfg, task)
+        label = _label(method, pt, pts)
+        cell_dir = run / "finetune" / method / _short(task) / (f"pt{pt}" if method != "bc_untrained" else "") / f"seed{seed}"
+        logcfg = LogConfig(run_dir=str(cell_dir), backend=cfg.log_backend)
+        ft_data = data([task], cfg.finetune_batch_size, cfg.collect.heldout_demos)
+        if method == "skills":
             fc = finetune_skills.FinetuneSkillsConfig(
-                pretrained=str(run / "pretrain-skills" / f"seed{pseed}"), data=data([held], cfg.finetune_batch_size, cfg.collect.heldout_demos),
-                loss=copy.deepcopy(cfg.finetune_loss), optim=_optim(cfg.finetune, seed), eval=copy.deepcopy(ev),
-                log=LogConfig(run_dir=str(run / "finetune" / "skills" / f"seed{seed}"), backend=cfg.log_backend),
+                pretrained=str(run / "pretrain-skills" / f"seed{pseed}"), pretrained_epoch=pt, data=ft_data,
+                loss=copy.deepcopy(cfg.finetune_loss), optim=_optim(cfg.finetune, seed), eval=ev, log=logcfg,
+                method=label,
             )
-            finetune_out["skills"][seed] = finetune_skills.main(fc)
-        for method in ("bc", "bc_untrained"):
-            if method not in cfg.methods:
-                continue
+            out = finetune_skills.main(fc)
+        else:
             tc = train_bc.TrainBCConfig(
                 stage="finetune", init_from=str(run / "pretrain-bc" / f"seed{pseed}") if method == "bc" else "",
-                data=data([held], cfg.finetune_batch_size, cfg.collect.heldout_demos), model=copy.deepcopy(cfg.bc_model),
-                optim=_optim(cfg.finetune, seed), eval=copy.deepcopy(ev), method=method,
-                log=LogConfig(run_dir=str(run / "finetune" / method / f"seed{seed}"), backend=cfg.log_backend),
+                init_epoch=pt if method == "bc" else 0, data=ft_data, model=copy.deepcopy(cfg.bc_model),
+                optim=_optim(cfg.finetune, seed), eval=ev, method=label, log=logcfg,
             )
-            finetune_out[method][seed] = train_bc.main(tc)
+            out = train_bc.main(tc)
+        finetune_out[(seed, task, method, pt)] = out
+        cell = ResultsTable.from_csv(out["results_csv"])
+        table.extend(cell)
+        last = max(cell.records, key=lambda r: r.epoch) if len(cell) else None
+        if last is not None:
+            log.info("  cell %d/%d  %-18s %-32s seed %d: success %.2f (%d rollouts) after epoch %d", i + 1, len(cells),
+                     label, _short(task), seed, last.success, last.num_rollouts, last.epoch)
     timings["finetune_eval_s"] = round(time.time() - t0, 1)
-    for method in cfg.methods:
-        for seed, out in finetune_out[method].items():
-            table.extend(ResultsTable.from_csv(out["results_csv"]))
     table.to_csv(run / "results.csv")
 
-    # --- figures and table
-    summary = {m: table.summary(m) for m in table.methods()} if len(table) else {}
+    # --- statistics, figures and table
+    log.info("skills-pipeline stage 4/4: statistics, figures, results.md")
+    summary = _summaries(table, cfg.bootstrap)
+    paired = _paired_tests(table, cfg, pts)
     if len(table):
-        plot_success_curve(table, run / "success_curve.png", title=f"Held-out {held}: success vs finetuning epoch")
+        plot_success_curve(table, run / "success_curve.png", title="Held-out tasks: success vs finetuning epoch")
     seg = {}
     if "skills" in cfg.methods:
         seg = _segmentation(run / "pretrain-skills" / f"seed{pre_seeds[0]}", demos, cfg, run / "segmentation.png")
-    rollout_segments = {s: o.get("rollout_segments", {}) for s, o in finetune_out.get("skills", {}).items()}
-    text = _results_markdown(cfg, table, summary, seg, rollout_segments, timings, collected)
+    rollout_segments = {f"{_short(k[1])}/{k[3]}/{k[0]}": o.get("rollout_segments", {})
+                        for k, o in finetune_out.items() if k[2] == "skills"}
+    timings["total_s"] = round(time.time() - start, 1)
+    text = _results_markdown(cfg, table, summary, paired, seg, timings, collected)
     tmp = run / "results.md.tmp"
     tmp.write_text(text)
     os.replace(tmp, run / "results.md")
-    log.info("skills-pipeline results:\n%s", table.format_summary() if len(table) else "(no evaluations)")
-    timings["total_s"] = round(time.time() - start, 1)
+    log.info("skills-pipeline results:\n%s", _format_table(table, summary, paired) if len(table) else "(no evaluations)")
     return {
-        "summary": {m: {k: v for k, v in s.items()} for m, s in summary.items()},
-        "table": table.format_summary() if len(table) else "",
+        "summary": summary,
+        "paired": paired,
+        "table": _format_table(table, summary, paired) if len(table) else "",
         "pretrain_segments": seg,
         "rollout_segments": rollout_segments,
         "timings": timings,
@@ -331,45 +429,114 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     }
 
 
+def _summaries(table, n_boot: int) -> dict:
+    """Per method: Table 1's mean success / T-CV / S-CV / per-task means plus their bootstrap 95 % intervals."""
+    from torchrl_skills.evaluation.stats import table1_bootstrap
+
+    out = {}
+    for m in table.methods():
+        s = table.summary(m)
+        boot = table1_bootstrap(table, m, n_boot=n_boot, seed=0)
+        rows = table.filter(method=m).records
+        out[m] = {
+            "mean_success": s["mean_success"], "t_cv": s["t_cv"], "s_cv": s["s_cv"], "per_task": s["per_task"],
+            "num_tasks": s["num_tasks"], "num_seeds": s["num_seeds"],
+            "rollouts": int(sum(r.num_rollouts for r in rows)), "evaluations": len(rows),
+            "ci": {k: [boot[k]["low"], boot[k]["high"]] for k in ("mean_success", "t_cv", "s_cv")},
+        }
+    return out
+
+
+def _paired_tests(table, cfg: SkillsPipelineConfig, pts: list[int]) -> dict:
+    """Paired tests of cfg.compare[0] against cfg.compare[1] over (task, seed) cells (success averaged over the
+    evaluated epochs, as Table 1's mean), at each PT: exact sign-flip permutation test and Wilcoxon signed-rank."""
+    from torchrl_skills.evaluation.stats import paired_test
+
+    a, b = cfg.compare
+    out = {}
+    for pt in pts:
+        la, lb = _label(a, pt, pts), _label(b, pt, pts)
+        if la not in table.methods() or lb not in table.methods():
+            continue
+        xa = {(t, s): v for t, seeds in table.per_task_seed(la).items() for s, v in seeds.items()}
+        xb = {(t, s): v for t, seeds in table.per_task_seed(lb).items() for s, v in seeds.items()}
+        keys_ = sorted(set(xa) & set(xb))
+        if not keys_:
+            continue
+        va, vb = [xa[k] for k in keys_], [xb[k] for k in keys_]
+        perm = paired_test(va, vb, method="permutation")
+        entry = {"a": la, "b": lb, "n_pairs": perm["n_pairs"], "mean_diff": perm["mean_diff"],
+                 "p_permutation": perm["p_value"]}
+        try:
+            entry["p_wilcoxon"] = paired_test(va, vb, method="wilcoxon")["p_value"]
+        except (ImportError, ValueError):
+            entry["p_wilcoxon"] = float("nan")
+        out[f"{la} vs {lb}"] = entry
+    return out
+
+
 def _segmentation(pretrain_dir: Path, demos: Path, cfg: SkillsPipelineConfig, path: Path) -> dict:
-    """Figure 2 from the pretrained skill model over demos of every task (held-out task included)."""
+    """Figure 2 and the segmentation scores from the pretrained skill model, over the demos of every task."""
     from torchrl_skills.data import DemoDataset
 
     model, _ = finetune_skills.load_skill_model(pretrain_dir)
     ds = DemoDataset.open(demos)
-    stats = pretrain_skills.segmentation_report(model, ds, path.parent, num_demos=len(cfg.collect.train_tasks) + 1,
-                                                name=path.name)
-    return stats
+    n = len(cfg.collect.train_tasks) + len(cfg.collect.heldout_tasks)
+    return pretrain_skills.segmentation_report(model, ds, path.parent, num_demos=min(n, 8), name=path.name)
 
 
-def _fmt(x) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}"
+def _fmt(x, digits: int = 2) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
-def _results_markdown(cfg, table, summary, seg, rollout_segments, timings, collected) -> str:
-    held = cfg.collect.heldout_task
-    lines = [
-        f"# skills-pipeline results (held-out task: {held})", "",
-        f"Pretraining tasks: {', '.join(cfg.collect.train_tasks)}; seeds: {cfg.seeds}; "
-        f"{cfg.eval.num_rollouts} rollouts per evaluation.", "",
-        "| method | mean success | S-CV | T-CV | final-epoch success (per seed) |", "|---|---|---|---|---|",
-    ]
+def _ci(pair) -> str:
+    lo, hi = pair
+    return "n/a" if lo is None or hi is None or math.isnan(lo) or math.isnan(hi) else f"[{lo:.2f}, {hi:.2f}]"
+
+
+def _format_table(table, summary: dict, paired: dict) -> str:
+    """Plain-text Table 1: per-task success, mean with its 95 % interval, T-CV, S-CV; then the paired tests."""
+    tasks = list(dict.fromkeys(r.task for r in table.records))
+    head = ["method"] + [_short(t) for t in tasks] + ["Mean [95% CI]", "T-CV [95% CI]", "S-CV [95% CI]", "rollouts"]
+    lines = [head]
     for m, s in summary.items():
-        rows = table.filter(method=m)
-        last = max(r.epoch for r in rows.records)
-        finals = [r.success for r in rows.records if r.epoch == last]
-        lines.append(f"| {m} | {s['mean_success']:.2f} | {_fmt(s['s_cv'])} | {_fmt(s['t_cv'])} | "
-                     f"{', '.join(f'{x:.2f}' for x in finals)} |")
-    lines += ["", "Mean success averages seeds and evaluated finetuning epochs (Table 1's convention); T-CV needs "
-              "several held-out tasks (n/a with one).", ""]
+        lines.append([m] + [_fmt(s["per_task"].get(t)) for t in tasks] + [
+            f"{_fmt(s['mean_success'])} {_ci(s['ci']['mean_success'])}", f"{_fmt(s['t_cv'])} {_ci(s['ci']['t_cv'])}",
+            f"{_fmt(s['s_cv'])} {_ci(s['ci']['s_cv'])}", str(s["rollouts"])])
+    widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
+    text = "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in lines)
+    for name, p in paired.items():
+        text += (f"\npaired test {name}: mean difference {p['mean_diff']:+.3f} over {p['n_pairs']} (task, seed) pairs, "
+                 f"p = {_fmt(p['p_permutation'], 3)} (exact permutation), {_fmt(p['p_wilcoxon'], 3)} (Wilcoxon)")
+    return text
+
+
+def _results_markdown(cfg, table, summary, paired, seg, timings, collected) -> str:
+    held = ", ".join(_short(t) for t in cfg.collect.heldout_tasks)
+    lines = [
+        "# skills-pipeline results", "",
+        f"Pretraining tasks: {', '.join(_short(t) for t in cfg.collect.train_tasks)}; held out: {held}; seeds: "
+        f"{cfg.seeds}; {cfg.eval.num_rollouts} rollouts per evaluation.", "",
+        "```", _format_table(table, summary, paired) if len(table) else "(no evaluations)", "```", "",
+        "Mean success averages tasks, seeds and evaluated finetuning epochs (Table 1's convention); T-CV is the "
+        "coefficient of variation of the per-task means, S-CV the per-task CV across seeds averaged over tasks "
+        "(ddof 1). Intervals: percentile bootstrap (seeds within task, rollouts within cell).", "",
+    ]
     if seg:
         lines += ["## Skill segmentation of the demos (pretrained q, argmax k)", "",
                   f"mean segment length {seg['mean_segment_length']:.1f} steps, {seg['segments_per_episode']:.1f} "
-                  f"segments per demo, {seg['skills_used']} skills used, usage "
-                  f"{[round(u, 2) for u in seg['usage']]}", ""]
-    for s, st in rollout_segments.items():
-        if st:
-            lines.append(f"- closed-loop skills, seed {s}: mean segment length {st['mean_segment_length']:.1f}, "
-                         f"{st['skills_used']} skills used")
-    lines += ["", f"Timings (s): {json.dumps(timings)}", ""]
+                  f"segments per demo, {seg['skills_used']} skills used, usage {[round(u, 2) for u in seg['usage']]}", ""]
+        vp = seg.get("vs_phases")
+        if vp:
+            lines += [f"Against the expert phases: NMI {vp['nmi']:.3f} (random segmentation with the same segment "
+                      f"lengths {vp['random_nmi_mean']:.3f} ± {vp['random_nmi_std']:.3f}), boundary F1 (±{vp['tolerance']} "
+                      f"steps) {vp['f1']:.3f} (random {vp['random_f1_mean']:.3f} ± {vp['random_f1_std']:.3f}), "
+                      f"skills per task {vp['mean_skills_used_per_task']:.1f}.", ""]
+        mech = seg.get("mechanism")
+        if mech:
+            lines += [f"Mechanism: posterior entropy {mech['posterior_entropy']:.3f} nats (log K = {mech['log_k']:.3f}); "
+                      f"π^A NLL {mech['nll']:.3f}, +{mech['delta_zero_z']:.3f} with z = 0, +{mech['delta_swap_skill']:.3f} "
+                      f"with the next skill's z, +{mech['delta_swap_episode']:.3f} with another episode's z; π^K agrees "
+                      f"with q on {100 * mech['prior_agreement']:.1f} % of steps.", ""]
+    lines += [f"Timings (s): {json.dumps(timings)}", ""]
     return "\n".join(lines)

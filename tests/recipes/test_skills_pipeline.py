@@ -14,11 +14,14 @@ def _check_outputs(out, run, methods, seeds):
     assert sorted({r.seed for r in table.records}) == seeds
     for m in methods:
         s = out["summary"][m]
-        assert 0.0 <= s["mean_success"] <= 1.0 and s["num_tasks"] == 1
+        assert s["num_tasks"] == 1 and s["rollouts"] == s["evaluations"]  # smoke: 1 rollout per evaluation
         assert math.isnan(s["t_cv"])  # a single held-out task: no T-CV
+        lo, hi = s["ci"]["mean_success"]
+        assert lo <= s["mean_success"] <= hi
     for name in ("results.csv", "results.md", "success_curve.png", "segmentation.png"):
         assert (run / name).stat().st_size > 0
-    assert "| skills |" in (run / "results.md").read_text()
+    text = (run / "results.md").read_text()
+    assert "Mean [95% CI]" in text and "\nskills " in text
 
 
 def test_pipeline_on_existing_demos(tmp_path):
@@ -27,25 +30,59 @@ def test_pipeline_on_existing_demos(tmp_path):
     cfg.run_dir = str(tmp_path / "pipe")
     cfg.demos = str(tmp_path / "demos")
     cfg.seeds = [95, 96]
-    cfg.methods = ["skills"]
     write_demos(tmp_path / "demos", per_task=1, tasks=("robosuite/Stack", "robosuite/Lift"))
     out = S.main(cfg)
     assert out["demos"]["collected"] is False
-    _check_outputs(out, tmp_path / "pipe", ["skills"], [95, 96])
-    assert not math.isnan(out["summary"]["skills"]["s_cv"]) or out["summary"]["skills"]["mean_success"] == 0.0
+    _check_outputs(out, tmp_path / "pipe", ["skills", "bc", "bc_untrained"], [95, 96])
     assert sum(out["pretrain_segments"]["usage"]) == pytest.approx(1.0)
+    assert set(out["pretrain_segments"]["mechanism"]) >= {"posterior_entropy", "delta_zero_z", "delta_swap_skill"}
+    # the paired test skills vs BC over the 2 (task, seed) cells
+    (name, p), = out["paired"].items()
+    assert name == "skills vs bc" and p["n_pairs"] == 2 and 0.0 <= p["p_permutation"] <= 1.0
     # only one pretraining run per method (pretrain_per_seed=False)
     assert [p.name for p in (tmp_path / "pipe" / "pretrain-skills").iterdir()] == ["seed95"]
+    # a rerun reuses every finished cell (same table)
+    again = S.main(cfg)
+    assert again["table"] == out["table"]
+
+
+def test_pretraining_sizes_are_separate_methods(tmp_path):
+    cfg = S.smoke()
+    cfg.run_dir = str(tmp_path / "pipe")
+    cfg.demos = str(tmp_path / "demos")
+    cfg.pretrain.epochs, cfg.pretrain.checkpoint_every = 2, 1
+    cfg.pretrain_epochs = [1, 2]
+    cfg.methods = ["skills", "bc"]
+    write_demos(tmp_path / "demos", per_task=1, tasks=("robosuite/Stack", "robosuite/Lift"))
+    out = S.main(cfg)
+    table = ResultsTable.from_csv(tmp_path / "pipe" / "results.csv")
+    assert table.methods() == ["skills@PT1", "skills@PT2", "bc@PT1", "bc@PT2"]
+    assert sorted({r.pretrain_epochs for r in table.records}) == [1, 2]
+    assert set(out["paired"]) == {"skills@PT1 vs bc@PT1", "skills@PT2 vs bc@PT2"}
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="also a pretraining task"):
-        S.CollectConfig(train_tasks=["Lift"], heldout_task="Lift")
+    with pytest.raises(ValueError, match="also pretraining tasks"):
+        S.CollectConfig(train_tasks=["Lift"], heldout_tasks=["Lift"])
     with pytest.raises(ValueError, match="unknown methods"):
         S.SkillsPipelineConfig(methods=["prise"])
+    with pytest.raises(ValueError, match="not a pretraining checkpoint"):
+        S.SkillsPipelineConfig(pretrain_epochs=[3])  # epochs 20, checkpoint_every 5
     cfg = make_config("skills-pipeline", "cpu", ["seeds=[1,2]", "collect.demos_per_task=3"])
     assert cfg.seeds == [1, 2] and cfg.collect.demos_per_task == 3
-    assert cfg.skill_model.object_state_dim == cfg.collect.object_state_dim == cfg.eval.object_state_dim
+    assert cfg.skill_model.object_state_dim == 23 and cfg.collect.object_state_layout == "slots"
+
+
+def test_presets_follow_the_protocol():
+    """The cpu preset: >= 2 held-out tasks and >= 20 rollouts per final evaluation; table1: >= 12 tasks, >= 4
+    held out, 3 seeds pretrained separately, 2 pretraining sizes, >= 20 rollouts per evaluation, >= 2 evaluations."""
+    cpu, t1 = S.cpu(), S.table1()
+    assert len(cpu.collect.heldout_tasks) >= 2 and cpu.eval.num_rollouts >= 20
+    assert cpu.eval.every == cpu.finetune.epochs  # the final epoch is evaluated
+    assert len(t1.collect.train_tasks) + len(t1.collect.heldout_tasks) >= 12 and len(t1.collect.heldout_tasks) >= 4
+    assert len(t1.seeds) == 3 and t1.pretrain_per_seed and len(t1.pretrain_epochs) == 2
+    assert t1.eval.num_rollouts >= 20 and t1.finetune.epochs // t1.eval.every >= 2
+    assert t1.skill_model.num_tasks == len(t1.collect.train_tasks) + len(t1.collect.heldout_tasks)
 
 
 @pytest.mark.slow
@@ -60,3 +97,4 @@ def test_pipeline_smoke_collects_real_demos(tmp_path):
     assert sorted(t["name"] for t in ds.metadata["tasks"]) == ["robosuite/Lift", "robosuite/Stack"]
     assert ds.num_episodes == 2
     _check_outputs(out, tmp_path / "pipe", ["skills", "bc", "bc_untrained"], [95])
+    assert out["pretrain_segments"]["vs_phases"]["num_episodes"] == 2
