@@ -23,6 +23,9 @@ JOBS = {
     "train-bc": "train_bc",
     "skills-pipeline": "skills_pipeline",
     "study-shift": "study_shift",
+    "pretrain-prise": "pretrain_prise",
+    "finetune-prise": "finetune_prise",
+    "task-prediction": "task_prediction",
 }
 
 

@@ -332,6 +332,13 @@ def main(cfg: SkillsPipelineConfig) -> dict:
         collected = collect_demos(cfg.collect, demos)
         collected["collected"] = True
     timings["collect_s"] = round(time.time() - t0, 1)
+    from torchrl_skills.data import DemoDataset
+
+    ds_all = DemoDataset.open(demos)
+    collected["content_hash"] = ds_all.content_hash()
+    collected["package_versions"] = ds_all.metadata.get("package_versions", {})
+    log.info("skills-pipeline: demos %s (%d episodes, content hash %s)", demos, ds_all.num_episodes,
+             collected["content_hash"])
     data = lambda tasks, bs, n=0: DataConfig(  # noqa: E731
         root=str(demos), tasks=[_registry_name(t) for t in tasks], batch_size=bs, num_demos=n)
     held = [_registry_name(t) for t in cfg.collect.heldout_tasks]
@@ -538,5 +545,9 @@ def _results_markdown(cfg, table, summary, paired, seg, timings, collected) -> s
                       f"π^A NLL {mech['nll']:.3f}, +{mech['delta_zero_z']:.3f} with z = 0, +{mech['delta_swap_skill']:.3f} "
                       f"with the next skill's z, +{mech['delta_swap_episode']:.3f} with another episode's z; π^K agrees "
                       f"with q on {100 * mech['prior_agreement']:.1f} % of steps.", ""]
-    lines += [f"Timings (s): {json.dumps(timings)}", ""]
+    versions = collected.get("package_versions") or {}
+    lines += [f"Demos: `{collected.get('root')}`, content hash `{collected.get('content_hash')}` (BLAKE2b of every "
+              f"stored leaf; equal hashes = bit-identical demos); "
+              + ", ".join(f"{k} {v}" for k, v in sorted(versions.items())), "",
+              f"Timings (s): {json.dumps(timings)}", ""]
     return "\n".join(lines)

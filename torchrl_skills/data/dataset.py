@@ -337,6 +337,31 @@ class DemoDataset:
         s, n = int(self._starts[i]), int(self._lengths[i])
         return self._storage[s:s + n]
 
+    def content_hash(self) -> str:
+        """A short BLAKE2b digest of the whole stored dataset (every leaf's bytes, in sorted key order, and the
+        episode boundaries): two datasets with the same digest hold the same demos, bit for bit. It reads the
+        whole storage (subsets hash the full dataset they share); the results pages record it.
+
+        Examples:
+            >>> import tempfile
+            >>> from torchrl_skills.testing import make_dataset
+            >>> a = make_dataset(tempfile.mkdtemp() + "/a", 3, image_keys=())
+            >>> b = make_dataset(tempfile.mkdtemp() + "/b", 3, image_keys=())
+            >>> a.content_hash() == b.content_hash(), len(a.content_hash())
+            (True, 16)
+        """
+        import hashlib
+
+        h = hashlib.blake2b(digest_size=8)
+        for key in sorted(self._storage.keys(True, True), key=str):
+            value = self._storage.get(key)
+            if not isinstance(value, torch.Tensor):
+                continue
+            h.update(str(key).encode())
+            h.update(value.as_subclass(torch.Tensor).contiguous().view(torch.uint8).numpy().tobytes()
+                     if value.numel() else b"")
+        return h.hexdigest()
+
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(root={str(self.root)!r}, num_episodes={self.num_episodes}, "
                 f"num_steps={self.num_steps}, tasks={len(self.metadata['tasks'])})")
