@@ -29,3 +29,10 @@ __all__ += [
     "skill_mechanism", "boundaries", "boundary_f1", "normalized_mutual_information", "random_baseline",
     "random_segmentation", "score_segmentation", "bootstrap_ci", "paired_test", "table1_bootstrap", "wilson_interval",
 ]
+# --- paper A, Appendix A: task prediction from a single observation ---
+from torchrl_skills.evaluation.task_prediction import (  # noqa: E402
+    TaskClassifier, episode_folds, plot_confusion, split_episodes, step_features, task_prediction_metrics,
+)
+
+__all__ += ["TaskClassifier", "episode_folds", "plot_confusion", "split_episodes", "step_features",
+            "task_prediction_metrics"]
