@@ -205,6 +205,46 @@ def test_actor_runs_in_env_rollout():
     assert roll[keys.IS_INIT][0].all() and (roll[HIDDEN_PI_K][0] == 0).all()
 
 
+def test_torchrl_collector_drives_the_actor():
+    """torchrl's Collector builds the env transforms from the actor's primers: every module must return a
+    transform (a module without state gives an empty Compose), else construction fails."""
+    from torchrl.collectors import Collector
+
+    cfg = tiny_skill_config(state_dim=6, subpolicy_state_dim=6, arm_dim=3, num_tasks=0)
+    torch.manual_seed(0)
+    model = make_skill_model(cfg)
+    actor = make_skill_actor(model)
+    assert model.pi_a.make_tensordict_primer() is not None  # the Markov π^A carries no state
+    env = TransformedEnv(ToyVLAEnv(), actor.make_primers())
+    collector = Collector(env, actor, frames_per_batch=6, total_frames=12)
+    try:
+        batches = list(collector)
+    finally:
+        collector.shutdown()
+    assert len(batches) == 2 and batches[0][keys.ACTION].shape[-1] == 4
+    assert batches[0][keys.SKILL_INDEX].dtype == torch.int64
+
+
+def test_pinned_acting_modes():
+    """skill= / param= / action= pin a choice whatever the interaction type."""
+    from tensordict.nn import InteractionType, set_interaction_type
+
+    model = _model()
+    td = tiny_skill_batch(batch=64, time=1, config=model.config)[:, 0]
+    with set_interaction_type(InteractionType.RANDOM):
+        a1 = make_skill_actor(model, skill="mode", param="mode", action="mode")(td.clone())
+        a2 = make_skill_actor(model, skill="mode", param="mode", action="mode")(td.clone())
+    torch.testing.assert_close(a1[keys.ACTION], a2[keys.ACTION])
+    torch.testing.assert_close(a1[keys.SKILL_PARAM], a1[keys.SKILL_LOC])
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        s1 = make_skill_actor(model, action="sample")(td.clone())
+        det = make_skill_actor(model)(td.clone())
+    assert not torch.allclose(s1[keys.ACTION][:, :-1], det[keys.ACTION][:, :-1])
+    torch.testing.assert_close(s1[keys.SKILL_PARAM], det[keys.SKILL_PARAM])
+    with pytest.raises(ValueError, match="mode"):
+        make_skill_actor(model, action="argmax")
+
+
 def test_set_keys_nested_on_modules():
     model = _model()
     model.pi_k.set_keys(logits=("mine", "k_logits"), feature=("enc", "f"))
