@@ -38,3 +38,18 @@ __all__ += [
     "ENCODER_KINDS", "make_visual_encoder", "precompute_latents",
     "POLICY_PRESETS", "LOC_KEY", "SCALE_KEY", "GaussianMLP", "make_gaussian_policy",
 ]
+# --- paper A: PRISE baseline ---
+from torchrl_skills.modules.prise import (  # noqa: E402
+    PRISE_CODE, PRISE_CODE_BUFFER, PRISE_DIST, PRISE_HISTORY, PRISE_HISTORY_MASK, PRISE_LATENT, PRISE_REFILL,
+    PRISE_TOKEN, PRISE_TOKEN_LOGITS, ActionEncoder, CausalHistoryEncoder, CodeBufferModule, CodeDecoder,
+    CodeDecoderModule, CodeTokenizer, HistoryModule, PriseActor, PriseModel, PriseModelConfig, TokenPolicyModule,
+    VectorQuantizer, demo_code_sequences, longest_prefix_tokens, make_prise_actor, make_prise_model,
+)
+
+__all__ += [
+    "PRISE_LATENT", "PRISE_CODE", "PRISE_TOKEN_LOGITS", "PRISE_TOKEN", "PRISE_REFILL", "PRISE_DIST", "PRISE_HISTORY",
+    "PRISE_HISTORY_MASK", "PRISE_CODE_BUFFER", "VectorQuantizer", "CausalHistoryEncoder", "ActionEncoder",
+    "CodeDecoder", "PriseModelConfig", "PriseModel", "make_prise_model", "HistoryModule", "TokenPolicyModule",
+    "CodeBufferModule", "CodeDecoderModule", "PriseActor", "make_prise_actor", "CodeTokenizer",
+    "longest_prefix_tokens", "demo_code_sequences",
+]

@@ -14,3 +14,7 @@ from torchrl_skills.objectives.gaussian_bc import GaussianBCLoss  # noqa: E402
 from torchrl_skills.objectives.tcn import TCNLoss, sample_tcn_triplets  # noqa: E402
 
 __all__ += ["BetaVAELoss", "ForwardPredictionLoss", "TCNLoss", "sample_tcn_triplets", "GaussianBCLoss"]
+# --- paper A: PRISE baseline ---
+from torchrl_skills.objectives.prise import PriseLoss, PriseTokenLoss  # noqa: E402
+
+__all__ += ["PriseLoss", "PriseTokenLoss"]

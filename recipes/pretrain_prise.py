@@ -1,0 +1,205 @@
+"""Pretrain PRISE (stages I and II) on multi-task demos: VQ action codes, then a BPE vocabulary over them.
+
+``torchrl-skills pretrain-prise --preset cpu data.root=runs/skills-pipeline/demos``
+
+Stage I trains :class:`~torchrl_skills.objectives.prise.PriseLoss` (VQ + decoder NLL + BYOL-style latent dynamics)
+on whole padded episodes and writes ``<log.run_dir>/checkpoints/ckpt_<epoch>.pt`` every
+``optim.checkpoint_every`` epochs, plus ``config.json``. Stage II runs at each of those epochs: every demo is
+encoded as a code sequence and Hugging Face ``tokenizers`` learns a BPE vocabulary of them, saved to
+``<run_dir>/tokenizers/tokenizer_<epoch>.json`` (the one that goes with ``ckpt_<epoch>.pt``; finetune-prise picks
+it by ``pretrained_epoch``) and, after the last epoch, ``<run_dir>/tokenizer.json``. Re-running the same command
+resumes from the last checkpoint.
+
+Reference:
+    Zheng et al., "PRISE: LLM-Style Sequence Compression for Learning Temporal Action Abstractions in Control",
+    ICML 2024, §4 (stages I and II); code: github.com/FrankZheng2022/PRISE (cfgs/prise_config.yaml).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from torchrl_skills.modules.prise import PriseModelConfig
+from torchrl_skills.recipes.pretrain_skills import _check_task_ids
+from torchrl_skills.utils import make_logger
+from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PriseLossConfig:
+    """Weights of PriseLoss (defaults: PRISE)."""
+
+    horizon: int = 3
+    """Steps of the latent forward model (PRISE nstep: 3)."""
+    beta: float = 0.25
+    """Commitment weight of the VQ term (0.25)."""
+    decoder_weight: float = 0.01
+    """Weight of the decoder NLL (PRISE's GMM loss coefficient: 0.01)."""
+    dynamics_weight: float = 1.0
+    """Weight of the dynamics term."""
+    vq_weight: float = 1.0
+    """Weight of the VQ term."""
+
+    def __post_init__(self):
+        if self.horizon < 0:
+            raise ValueError(f"loss.horizon must be >= 0, got {self.horizon}")
+        for name in ("beta", "decoder_weight", "dynamics_weight", "vq_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"loss.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass
+class BPEConfig:
+    """Stage II: the BPE vocabulary over code sequences (defaults: PRISE)."""
+
+    vocab_size: int = 200
+    """Largest vocabulary, the C codes included (PRISE: 200)."""
+    min_frequency: int = 5
+    """Merge a pair only if it occurs at least this often (PRISE: 5)."""
+    max_token_length: int = 20
+    """Longest token, in codes (PRISE: 20)."""
+
+    def __post_init__(self):
+        if self.vocab_size < 1 or self.max_token_length < 1 or self.min_frequency < 0:
+            raise ValueError(f"bpe: vocab_size and max_token_length must be >= 1 and min_frequency >= 0, got "
+                             f"{self.vocab_size}, {self.max_token_length}, {self.min_frequency}")
+
+
+@dataclass
+class PretrainPriseConfig:
+    """pretrain-prise: multi-task demos in, PRISE checkpoints and BPE tokenizers out."""
+
+    data: DataConfig = field(default_factory=lambda: DataConfig(batch_size=8))
+    """Demos (the pretraining tasks)."""
+    model: PriseModelConfig = field(default_factory=PriseModelConfig)
+    """Sizes and inputs of the PRISE networks."""
+    loss: PriseLossConfig = field(default_factory=PriseLossConfig)
+    """Stage I loss weights."""
+    bpe: BPEConfig = field(default_factory=BPEConfig)
+    """Stage II vocabulary."""
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-4))
+    """Epochs, lr (PRISE: 1e-4), checkpoints, seed."""
+    log: LogConfig = field(default_factory=lambda: LogConfig(run_dir="runs/prise/pretrain"))
+    """Run directory and logger."""
+
+    def __post_init__(self):
+        if self.bpe.vocab_size < self.model.num_codes:
+            raise ValueError(f"bpe.vocab_size={self.bpe.vocab_size} must be >= model.num_codes={self.model.num_codes}")
+
+
+def _smoke_model(num_tasks: int = 4) -> PriseModelConfig:
+    """The smoke presets' tiny PRISE model (state features, widths 16-32)."""
+    return PriseModelConfig(
+        image_keys=(), state_dim=9, object_state_dim=23, num_tasks=num_tasks, task_embed_dim=4, latent_dim=16, history=4,
+        transformer_layers=1, transformer_heads=2, transformer_ff=32, hidden_dim=32, num_codes=10, decoder_hidden=(32,),
+        n_components=1, min_scale=0.05, token_hidden=(32,),
+    )
+
+
+def _cpu_model(num_tasks: int = 4, object_state_dim: int = 23) -> PriseModelConfig:
+    """The cpu presets' PRISE model (state features, widths 64-128, history 4)."""
+    return PriseModelConfig(
+        image_keys=(), state_dim=9, object_state_dim=object_state_dim, num_tasks=num_tasks, task_embed_dim=8,
+        latent_dim=64, history=4, transformer_layers=2, transformer_heads=4, transformer_ff=128, hidden_dim=128,
+        num_codes=10, decoder_hidden=(128,), n_components=1, min_scale=0.05, token_hidden=(128,),
+    )
+
+
+def smoke() -> PretrainPriseConfig:
+    """Seconds: a tiny model, 2 epochs, a small vocabulary (tests point data.root at a synthetic dataset)."""
+    return PretrainPriseConfig(
+        data=DataConfig(root="runs/smoke/demos", batch_size=2), model=_smoke_model(4),
+        loss=PriseLossConfig(decoder_weight=1.0), bpe=BPEConfig(vocab_size=40, min_frequency=2, max_token_length=8),
+        optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1),
+        log=LogConfig(run_dir="runs/smoke/pretrain-prise", backend="none"),
+    )
+
+
+def cpu() -> PretrainPriseConfig:
+    """Minutes on a 2-core CPU (the skills-pipeline cpu data): state features, D = 64, history 4, C = 10, 30 epochs.
+
+    The decoder NLL weighs 1 (not PRISE's 0.01) so that the decoder fits in 30 small epochs."""
+    return PretrainPriseConfig(
+        data=DataConfig(root="runs/skills-pipeline/demos", batch_size=4,
+                        tasks=["robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk"]),
+        model=_cpu_model(4, 23), loss=PriseLossConfig(decoder_weight=1.0),
+        bpe=BPEConfig(vocab_size=200, min_frequency=5, max_token_length=20),
+        optim=OptimConfig(epochs=30, lr=1e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
+        log=LogConfig(run_dir="runs/prise/pretrain"),
+    )
+
+
+def paper() -> PretrainPriseConfig:
+    """PRISE's sizes (GPU): two 128-px cameras with ResNet-18, D = 64, history 10, 4-layer transformer, C = 10,
+    hidden 1024, vocabulary 200, lr 1e-4."""
+    return PretrainPriseConfig(
+        data=DataConfig(root="runs/skills/demos", batch_size=8), model=PriseModelConfig(),
+        optim=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
+        log=LogConfig(run_dir="runs/prise/pretrain"),
+    )
+
+
+PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
+
+
+def tokenizer_path(run_dir: str | Path, epoch: int) -> Path:
+    """``<run_dir>/tokenizers/tokenizer_<epoch:04d>.json``, the vocabulary learnt from ``ckpt_<epoch>.pt``'s codes."""
+    return Path(run_dir) / "tokenizers" / f"tokenizer_{epoch:04d}.json"
+
+
+def learn_vocabulary(model, ds, bpe: BPEConfig, path: Path) -> dict:
+    """Stage II: encode every demo of ``ds`` with ``model``, learn the BPE vocabulary, save it to ``path``.
+
+    Returns ``vocab_size``, ``mean_token_length`` (codes per token over the demos) and ``codes_used``.
+    """
+    from torchrl_skills.modules.prise import CodeTokenizer, demo_code_sequences
+
+    seqs = demo_code_sequences(model, ds)
+    tok = CodeTokenizer.train(seqs, num_codes=model.config.num_codes, vocab_size=bpe.vocab_size,
+                              min_frequency=bpe.min_frequency, max_token_length=bpe.max_token_length)
+    tok.save(path)
+    n_codes = sum(len(s) for s in seqs)
+    n_tokens = sum(len(tok.encode(s)) for s in seqs)
+    return {"vocab_size": tok.vocab_size, "mean_token_length": n_codes / max(n_tokens, 1),
+            "codes_used": len({c for s in seqs for c in s})}
+
+
+def main(cfg: PretrainPriseConfig) -> dict:
+    """Stages I and II; returns the final metrics, the checkpoint and the tokenizer paths."""
+    from torchrl_skills.modules.prise import make_prise_model
+    from torchrl_skills.objectives.prise import PriseLoss
+
+    start = time.time()
+    run_dir = start_run(cfg)
+    ds = open_demos(cfg.data)
+    _check_task_ids(ds, cfg.model.num_tasks, "model")
+    log.info("pretrain-prise: %d episodes, %d steps", ds.num_episodes, ds.num_steps)
+    model = make_prise_model(cfg.model).to(cfg.optim.device)
+    loss = PriseLoss(model, **dataclasses.asdict(cfg.loss))
+    loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
+    logger = make_logger(cfg.log.backend, run_dir, "pretrain-prise", project=cfg.log.project)
+
+    def stage_two(epoch: int, metrics: dict) -> dict:  # the vocabulary of each checkpoint's codes
+        if epoch % cfg.optim.checkpoint_every and epoch != cfg.optim.epochs:
+            return {}
+        return learn_vocabulary(model, ds, cfg.bpe, tokenizer_path(run_dir, epoch))
+
+    out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="prise", model_config=cfg.model, logger=logger,
+                    on_epoch_end=stage_two, desc="pretrain-prise")
+    final = tokenizer_path(run_dir, out["epoch"])
+    vocab = learn_vocabulary(model, ds, cfg.bpe, final) if not final.is_file() else {}
+    (run_dir / "tokenizer.json").write_text(final.read_text())
+    last = out["history"][-1] if out["history"] else {}
+    return {
+        "epochs": out["epoch"],
+        "resumed_from": out["resumed_from"],
+        "checkpoint": str(out["ckpt"]),
+        "tokenizer": str(run_dir / "tokenizer.json"),
+        "final": {k: v for k, v in (last | vocab).items() if isinstance(v, (int, float))},
+        "wall_time_s": round(time.time() - start, 1),
+    }
