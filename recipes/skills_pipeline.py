@@ -36,12 +36,26 @@ import torch
 
 from torchrl_skills import keys
 from torchrl_skills.modules.bc import BCModelConfig
-from torchrl_skills.recipes import finetune_skills, pretrain_skills, train_bc
+from torchrl_skills.recipes import finetune_prise, finetune_skills, pretrain_prise, pretrain_skills, train_bc
 from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model
 from torchrl_skills.utils import save_config
 from torchrl_skills.utils.training import DataConfig, EvalConfig, LogConfig, OptimConfig, PadObservation
 
 log = logging.getLogger(__name__)
+
+
+def _prise_model_config(**kw):
+    from torchrl_skills.modules.prise import PriseModelConfig
+
+    return PriseModelConfig(**kw)
+
+
+def _prise_loss_config(**kw):
+    return pretrain_prise.PriseLossConfig(**kw)
+
+
+def _prise_bpe_config(**kw):
+    return pretrain_prise.BPEConfig(**kw)
 
 
 def _suite(split: str) -> list[str]:
@@ -99,7 +113,7 @@ class CollectConfig:
             raise ValueError(f"collect.object_state_layout must be 'slots' or 'raw', got {self.object_state_layout!r}")
 
 
-METHODS = ("skills", "bc", "bc_untrained")
+METHODS = ("skills", "bc", "bc_untrained", "prise")
 
 
 @dataclass
@@ -116,6 +130,16 @@ class SkillsPipelineConfig:
     """SkillModelConfig."""
     bc_model: BCModelConfig = field(default_factory=BCModelConfig)
     """BC policy config (same encoder inputs as the skill model)."""
+    prise_model: object = field(default_factory=_prise_model_config)
+    """PriseModelConfig (same encoder inputs as the skill model)."""
+    prise_loss: object = field(default_factory=_prise_loss_config)
+    """PRISE stage-I loss weights (PriseLossConfig)."""
+    prise_bpe: object = field(default_factory=_prise_bpe_config)
+    """PRISE stage-II vocabulary (BPEConfig)."""
+    prise_pretrain: OptimConfig = field(default_factory=lambda: OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5))
+    """PRISE pretraining epochs/lr (its checkpoints must include the pretrain_epochs; PRISE: lr 1e-4)."""
+    prise_finetune: OptimConfig = field(default_factory=lambda: OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5))
+    """PRISE token-policy finetuning epochs/lr."""
     skill_loss: SkillLossConfig = field(default_factory=SkillLossConfig)
     """Pretraining loss weights."""
     finetune_loss: SkillLossConfig = field(default_factory=lambda: SkillLossConfig(kl_k_weight=0.0, kl_z_weight=0.0, norm_weight=0.0))
@@ -158,12 +182,14 @@ class SkillsPipelineConfig:
             raise ValueError(f"unknown methods {bad}; valid: {', '.join(METHODS)}")
         if len(self.compare) != 2 or not set(self.compare) <= set(METHODS):
             raise ValueError(f"compare must name two of {METHODS}, got {self.compare}")
+        optims = [("pretrain", self.pretrain)] + ([("prise_pretrain", self.prise_pretrain)] if "prise" in self.methods else [])
         for e in self.pretrain_epochs:
-            if e < 1 or e > self.pretrain.epochs or (e % self.pretrain.checkpoint_every and e != self.pretrain.epochs):
-                raise ValueError(
-                    f"pretrain_epochs: {e} is not a pretraining checkpoint (epochs {self.pretrain.epochs}, "
-                    f"checkpoint_every {self.pretrain.checkpoint_every})"
-                )
+            for name, o in optims:
+                if e < 1 or e > o.epochs or (e % o.checkpoint_every and e != o.epochs):
+                    raise ValueError(
+                        f"pretrain_epochs: {e} is not a {name} checkpoint (epochs {o.epochs}, "
+                        f"checkpoint_every {o.checkpoint_every})"
+                    )
         if self.log_backend not in ("wandb", "csv", "none"):
             raise ValueError(f"log_backend must be 'wandb', 'csv' or 'none', got {self.log_backend!r}")
 
@@ -177,6 +203,10 @@ def smoke() -> SkillsPipelineConfig:
     """About a minute: 1 demo of Stack, 1 of Lift held out, tiny models, 1 seed, 1 short rollout (for tests)."""
     skill = _smoke_model(num_tasks=2)
     return SkillsPipelineConfig(
+        prise_model=pretrain_prise._smoke_model(2), prise_loss=_prise_loss_config(decoder_weight=1.0),
+        prise_bpe=_prise_bpe_config(vocab_size=40, min_frequency=2, max_token_length=8),
+        prise_pretrain=OptimConfig(epochs=1, lr=1e-3, checkpoint_every=1),
+        prise_finetune=OptimConfig(epochs=1, lr=1e-3, checkpoint_every=1),
         run_dir="runs/smoke/skills-pipeline",
         collect=CollectConfig(train_tasks=["Stack"], heldout_tasks=["Lift"], demos_per_task=1, horizon=200),
         skill_model=skill, bc_model=BCModelConfig.like(skill),
@@ -198,7 +228,11 @@ def cpu() -> SkillsPipelineConfig:
     return SkillsPipelineConfig(
         run_dir="runs/skills-pipeline",
         collect=CollectConfig(train_tasks=train, heldout_tasks=held, demos_per_task=10, horizon=400),
-        skill_model=skill, bc_model=bc,
+        skill_model=skill, bc_model=bc, prise_model=pretrain_prise._cpu_model(len(train) + len(held), 23),
+        prise_loss=_prise_loss_config(decoder_weight=1.0),
+        prise_bpe=_prise_bpe_config(vocab_size=200, min_frequency=5, max_token_length=20),
+        prise_pretrain=OptimConfig(epochs=40, lr=1e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
+        prise_finetune=OptimConfig(epochs=80, lr=1e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1),
         pretrain=OptimConfig(epochs=40, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
         finetune=OptimConfig(epochs=80, lr=3e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1),
         pretrain_batch_size=4, finetune_batch_size=2, seeds=[95, 96, 97], pretrain_per_seed=False,
@@ -215,8 +249,9 @@ def table1() -> SkillsPipelineConfig:
     cfg.collect.heldout_tasks = _suite("test")
     cfg.collect.demos_per_task = 16
     cfg.collect.heldout_demos = 10
-    skill, bc = _cpu_sizes(num_tasks=len(cfg.collect.train_tasks) + len(cfg.collect.heldout_tasks))
-    cfg.skill_model, cfg.bc_model = skill, bc
+    n = len(cfg.collect.train_tasks) + len(cfg.collect.heldout_tasks)
+    cfg.skill_model, cfg.bc_model = _cpu_sizes(num_tasks=n)
+    cfg.prise_model = pretrain_prise._cpu_model(n, 23)
     cfg.pretrain_per_seed = True
     cfg.pretrain_epochs = [20, 40]
     cfg.eval.every = 40
@@ -233,6 +268,7 @@ def cpu_pixels() -> SkillsPipelineConfig:
     cfg.skill_model = _model_config(**{**dataclasses.asdict(cfg.skill_model), "image_keys": (keys.IMAGE, keys.WRIST_IMAGE),
                                        "camera": "conv", "camera_dim": 32, "object_state_dim": 0})
     cfg.bc_model = BCModelConfig.like(cfg.skill_model)
+    cfg.methods = ["skills", "bc", "bc_untrained"]  # PRISE's cpu model reads state features only
     cfg.eval.cameras = list(cfg.collect.cameras)
     cfg.eval.image_size = 64
     return cfg
@@ -247,6 +283,8 @@ def paper() -> SkillsPipelineConfig:
         collect=CollectConfig(demos_per_task=50, horizon=600,
                               cameras=["agentview", "robot0_eye_in_hand"], image_size=128, variation="diverse"),
         skill_model=_model_config(num_tasks=n, object_state_dim=0), bc_model=BCModelConfig(num_tasks=n),
+        prise_model=_prise_model_config(num_tasks=n), prise_pretrain=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
+        prise_finetune=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
         pretrain=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"), pretrain_epochs=[5, 20],
         finetune=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
         eval=EvalConfig(num_rollouts=20, max_steps=600, image_size=128, every=1),
@@ -366,6 +404,13 @@ def main(cfg: SkillsPipelineConfig) -> dict:
                 log=LogConfig(run_dir=str(run / "pretrain-bc" / f"seed{seed}"), backend=cfg.log_backend),
             )
             pre["bc"][seed] = train_bc.main(bc)
+        if "prise" in cfg.methods:
+            pp = pretrain_prise.PretrainPriseConfig(
+                data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size), model=copy.deepcopy(cfg.prise_model),
+                loss=copy.deepcopy(cfg.prise_loss), bpe=copy.deepcopy(cfg.prise_bpe), optim=_optim(cfg.prise_pretrain, seed),
+                log=LogConfig(run_dir=str(run / "pretrain-prise" / f"seed{seed}"), backend=cfg.log_backend),
+            )
+            pre.setdefault("prise", {})[seed] = pretrain_prise.main(pp)
     timings["pretrain_s"] = round(time.time() - t0, 1)
 
     # --- finetuning + evaluation, one cell per (seed, task, method, PT); a finished cell is reused
@@ -390,6 +435,12 @@ def main(cfg: SkillsPipelineConfig) -> dict:
                 method=label,
             )
             out = finetune_skills.main(fc)
+        elif method == "prise":
+            fp = finetune_prise.FinetunePriseConfig(
+                pretrained=str(run / "pretrain-prise" / f"seed{pseed}"), pretrained_epoch=pt, data=ft_data,
+                optim=_optim(cfg.prise_finetune, seed), eval=ev, log=logcfg, method=label,
+            )
+            out = finetune_prise.main(fp)
         else:
             tc = train_bc.TrainBCConfig(
                 stage="finetune", init_from=str(run / "pretrain-bc" / f"seed{pseed}") if method == "bc" else "",

@@ -33,7 +33,7 @@ def test_pipeline_on_existing_demos(tmp_path):
     write_demos(tmp_path / "demos", per_task=1, tasks=("robosuite/Stack", "robosuite/Lift"))
     out = S.main(cfg)
     assert out["demos"]["collected"] is False
-    _check_outputs(out, tmp_path / "pipe", ["skills", "bc", "bc_untrained"], [95, 96])
+    _check_outputs(out, tmp_path / "pipe", ["skills", "bc", "bc_untrained", "prise"], [95, 96])
     assert sum(out["pretrain_segments"]["usage"]) == pytest.approx(1.0)
     assert set(out["pretrain_segments"]["mechanism"]) >= {"posterior_entropy", "delta_zero_z", "delta_swap_skill"}
     # the paired test skills vs BC over the 2 (task, seed) cells
@@ -51,12 +51,13 @@ def test_pretraining_sizes_are_separate_methods(tmp_path):
     cfg.run_dir = str(tmp_path / "pipe")
     cfg.demos = str(tmp_path / "demos")
     cfg.pretrain.epochs, cfg.pretrain.checkpoint_every = 2, 1
+    cfg.prise_pretrain.epochs, cfg.prise_pretrain.checkpoint_every = 2, 1
     cfg.pretrain_epochs = [1, 2]
-    cfg.methods = ["skills", "bc"]
+    cfg.methods = ["skills", "bc", "prise"]
     write_demos(tmp_path / "demos", per_task=1, tasks=("robosuite/Stack", "robosuite/Lift"))
     out = S.main(cfg)
     table = ResultsTable.from_csv(tmp_path / "pipe" / "results.csv")
-    assert table.methods() == ["skills@PT1", "skills@PT2", "bc@PT1", "bc@PT2"]
+    assert table.methods() == ["skills@PT1", "skills@PT2", "bc@PT1", "bc@PT2", "prise@PT1", "prise@PT2"]
     assert sorted({r.pretrain_epochs for r in table.records}) == [1, 2]
     assert set(out["paired"]) == {"skills@PT1 vs bc@PT1", "skills@PT2 vs bc@PT2"}
 
@@ -65,8 +66,8 @@ def test_config_validation():
     with pytest.raises(ValueError, match="also pretraining tasks"):
         S.CollectConfig(train_tasks=["Lift"], heldout_tasks=["Lift"])
     with pytest.raises(ValueError, match="unknown methods"):
-        S.SkillsPipelineConfig(methods=["prise"])
-    with pytest.raises(ValueError, match="not a pretraining checkpoint"):
+        S.SkillsPipelineConfig(methods=["diffusion"])
+    with pytest.raises(ValueError, match="not a pretrain checkpoint"):
         S.SkillsPipelineConfig(pretrain_epochs=[3])  # epochs 20, checkpoint_every 5
     cfg = make_config("skills-pipeline", "cpu", ["seeds=[1,2]", "collect.demos_per_task=3"])
     assert cfg.seeds == [1, 2] and cfg.collect.demos_per_task == 3
@@ -96,5 +97,5 @@ def test_pipeline_smoke_collects_real_demos(tmp_path):
     ds = DemoDataset.open(tmp_path / "pipe" / "demos")
     assert sorted(t["name"] for t in ds.metadata["tasks"]) == ["robosuite/Lift", "robosuite/Stack"]
     assert ds.num_episodes == 2
-    _check_outputs(out, tmp_path / "pipe", ["skills", "bc", "bc_untrained"], [95])
+    _check_outputs(out, tmp_path / "pipe", ["skills", "bc", "bc_untrained", "prise"], [95])
     assert out["pretrain_segments"]["vs_phases"]["num_episodes"] == 2
