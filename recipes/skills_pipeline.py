@@ -169,6 +169,9 @@ class SkillsPipelineConfig:
     """Bootstrap resamples of the 95 % intervals (seeds within task, rollouts within cell)."""
     log_backend: str = "wandb"
     """Logger of every stage: "wandb" (offline), "csv" or "none"."""
+    report_only: bool = False
+    """Train and evaluate nothing: write the table from the cells that have finished (a progress report of a long
+    run, e.g. while other processes run the missing cells); the missing cells are listed."""
 
     def __post_init__(self):
         self.seeds = [int(s) for s in self.seeds]
@@ -361,8 +364,8 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     save_config(cfg, run / "config.json")
     timings: dict = {}
     t0 = time.time()
-    if cfg.demos:
-        demos = Path(cfg.demos)
+    if cfg.demos or cfg.report_only:
+        demos = Path(cfg.demos) if cfg.demos else run / "demos"
         collected = {"root": str(demos), "collected": False}
     else:
         demos = run / "demos"
@@ -388,7 +391,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
              [m for m in cfg.methods if m != "bc_untrained"], len(cfg.collect.train_tasks), pre_seeds)
     pre = {"skills": {}, "bc": {}}
     t0 = time.time()
-    for seed in pre_seeds:
+    for seed in ([] if cfg.report_only else pre_seeds):
         if "skills" in cfg.methods:
             pc = pretrain_skills.PretrainSkillsConfig(
                 data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size), model=copy.deepcopy(cfg.skill_model),
@@ -421,11 +424,18 @@ def main(cfg: SkillsPipelineConfig) -> dict:
              for pt in (pts if m != "bc_untrained" else [0])]
     log.info("skills-pipeline stage 3/4: %d finetuning cells (%d seeds x %d tasks), %d rollouts per evaluation",
              len(cells), len(cfg.seeds), len(held), cfg.eval.num_rollouts)
+    missing = []
     for i, (seed, task, method, pt) in enumerate(cells):
         pseed = seed if cfg.pretrain_per_seed else pre_seeds[0]
         ev = _eval_cfg(cfg, task)
         label = _label(method, pt, pts)
         cell_dir = run / "finetune" / method / _short(task) / (f"pt{pt}" if method != "bc_untrained" else "") / f"seed{seed}"
+        if cfg.report_only:
+            if (cell_dir / "results.csv").exists():
+                table.extend(ResultsTable.from_csv(cell_dir / "results.csv"))
+            else:
+                missing.append(f"{label}/{_short(task)}/seed{seed}")
+            continue
         logcfg = LogConfig(run_dir=str(cell_dir), backend=cfg.log_backend)
         ft_data = data([task], cfg.finetune_batch_size, cfg.collect.heldout_demos)
         if method == "skills":
@@ -464,13 +474,17 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     paired = _paired_tests(table, cfg, pts)
     if len(table):
         plot_success_curve(table, run / "success_curve.png", title="Held-out tasks: success vs finetuning epoch")
+    if missing:
+        log.info("skills-pipeline: %d of %d cells have not finished: %s", len(missing), len(cells), ", ".join(missing))
     seg = {}
-    if "skills" in cfg.methods:
+    if "skills" in cfg.methods and (run / "pretrain-skills" / f"seed{pre_seeds[0]}" / "checkpoints").exists():
         seg = _segmentation(run / "pretrain-skills" / f"seed{pre_seeds[0]}", demos, cfg, run / "segmentation.png")
     rollout_segments = {f"{_short(k[1])}/{k[3]}/{k[0]}": o.get("rollout_segments", {})
                         for k, o in finetune_out.items() if k[2] == "skills"}
     timings["total_s"] = round(time.time() - start, 1)
     text = _results_markdown(cfg, table, summary, paired, seg, timings, collected)
+    if missing:
+        text += f"\n**Partial**: {len(missing)} of {len(cells)} cells have not finished: {', '.join(missing)}.\n"
     tmp = run / "results.md.tmp"
     tmp.write_text(text)
     os.replace(tmp, run / "results.md")
@@ -482,6 +496,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
         "pretrain_segments": seg,
         "rollout_segments": rollout_segments,
         "timings": timings,
+        "missing_cells": missing,
         "demos": collected,
         "outputs": {name: str(run / name) for name in ("results.csv", "results.md", "success_curve.png", "segmentation.png")},
     }

@@ -44,6 +44,13 @@ def test_pipeline_on_existing_demos(tmp_path):
     # a rerun reuses every finished cell (same table)
     again = S.main(cfg)
     assert again["table"] == out["table"]
+    # report_only: the table of the finished cells, the unfinished ones listed, nothing trained
+    (tmp_path / "pipe" / "finetune" / "bc" / "Lift" / "pt1" / "seed96" / "results.csv").unlink()
+    cfg.report_only = True
+    part = S.main(cfg)
+    assert part["missing_cells"] == ["bc/Lift/seed96"]
+    assert not (tmp_path / "pipe" / "finetune" / "bc" / "Lift" / "pt1" / "seed96" / "results.csv").exists()
+    assert part["summary"]["bc"]["evaluations"] == 1 and "Partial" in (tmp_path / "pipe" / "results.md").read_text()
 
 
 def test_pretraining_sizes_are_separate_methods(tmp_path):
