@@ -3,9 +3,9 @@
 A short pretraining (the cpu preset's model, a few hundred steps) on scripted demos of three tasks. With the
 default (DEPS's Markov compressed) subpolicy, q commits to skills, π^A needs z, and the segmentation agrees with
 the expert phases far better than a random segmentation with the same segment lengths. With the paper's LSTM
-subpolicy (the pre-issue default), π^A reads the phase from the proprio history and ignores z: q stays near
-uniform and the z ablations change nothing (degenerate mode (ii) of §3.5). Both directions are asserted, so the
-checks can be seen to fail on the broken model.
+subpolicy (the pre-issue default), π^A reads the phase from the proprio history and ignores z: the z ablations
+change nothing (degenerate mode (ii) of §3.5). Both directions are asserted, so the checks can be seen to fail on
+the broken model.
 """
 import pytest
 import torch
@@ -55,12 +55,12 @@ def test_markov_subpolicy_uses_skills_that_match_the_phases(demos, tmp_path):
 
 
 def test_lstm_subpolicy_fails_the_mechanism_checks(demos, tmp_path):
-    """The broken version: the paper's LSTM π^A (the pre-issue cpu default) with the old learned q std. Its q
-    stays near uniform and z does not matter. Its argmax segmentation still beats a random one on NMI (the
-    bidirectional q tracks the phase even while it is near uniform), so NMI alone does not reveal the degenerate
-    model here: the entropy and the z ablations do."""
+    """The broken version: the paper's LSTM π^A (the pre-issue cpu default) with the old learned q std. z does
+    not matter to it (zeroing or swapping z changes its NLL by well under 0.5 nats, against > 5 nats for the Markov
+    head on the same data). On these 12 demos its q is not uniform either (entropy between 0.7 and 0.85 log K; it was 0.996
+    log K on the 48 demos of the old cpu preset) and its argmax segmentation beats a random one on NMI, so at this
+    size only the z ablations tell the degenerate model apart; the test asserts exactly that."""
     torch.manual_seed(0)
     seg = _pretrain(demos, tmp_path / "lstm", subpolicy="lstm", subpolicy_mlp=(128,), q_scale="learned")
     checks = _checks(seg, seg["mechanism"]["log_k"])
-    failed = [name for name in ("posterior under log K", "zeroing z hurts", "another skill's z hurts") if not checks[name]]
-    assert len(failed) == 3, (checks, seg["mechanism"], seg["vs_phases"])
+    assert not checks["zeroing z hurts"] and not checks["another skill's z hurts"], (checks, seg["mechanism"])
