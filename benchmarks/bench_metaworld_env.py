@@ -1,9 +1,13 @@
 """Benchmark MetaWorldEnv: step rate raw vs wrapped, reset time, frame time by render quality.
 
-Run: ``MUJOCO_GL=egl python benchmarks/bench_metaworld_env.py [--task pick-place-v3] [--steps 2000]``
+Run: ``OMP_NUM_THREADS=1 MUJOCO_GL=egl python benchmarks/bench_metaworld_env.py [--task pick-place-v3] [--steps 2000]``
 
-Prints one line per figure. Raw and wrapped step rates are measured interleaved, in rounds, in one process
-(the machine is shared, so only ratios measured side by side are meaningful).
+Prints one line per figure, with the load average. Raw and wrapped step rates are measured interleaved, in
+>= 5 rounds, in one process (the machine is shared, so only ratios measured side by side are meaningful):
+both sides replay the same actions from the same task variation and start state, no reset is timed, and
+the overhead is the median over rounds of ``raw rate / our rate - 1``. The wrapper is driven four ways:
+``rollout`` (no early stop / the default ``break_when_any_done=True``), a hand loop of ``env.step`` +
+``step_mdp`` and one of ``env.step_and_maybe_reset``.
 """
 from __future__ import annotations
 
@@ -16,37 +20,49 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from torchrl.envs.utils import step_mdp  # noqa: E402
+
+LOOPS = ("inner _step", "rollout", "rollout_break", "step+step_mdp", "step_and_maybe_reset")
 
 
-def _raw_steps(raw, n: int, actions: np.ndarray) -> float:
+def _load() -> str:
+    return "load avg %.2f %.2f %.2f" % os.getloadavg()
+
+
+def _raw_steps(raw, actions: np.ndarray) -> tuple[float, np.ndarray]:
     raw.reset()
     t = time.perf_counter()
-    for i in range(n):
-        if raw.curr_path_length >= raw.max_path_length:
-            raw.reset()
-        raw.step(actions[i])
-    return n / (time.perf_counter() - t)
+    for a in actions:
+        obs, *_ = raw.step(a)
+    return len(actions) / (time.perf_counter() - t), obs
 
 
-def _env_steps(env, n: int, actions: torch.Tensor) -> float:
+def _policy(actions: torch.Tensor):
+    it = iter(actions)
+    return lambda td: td.set("action", next(it))
+
+
+def _env_steps(env, actions: torch.Tensor, loop: str) -> tuple[float, np.ndarray]:
+    """Steps/s of one way of driving the wrapper over ``actions`` from a reset (the reset is not timed)."""
     td = env.reset()
     t = time.perf_counter()
-    for i in range(n):
-        td["action"] = actions[i]
-        td = env.step_and_maybe_reset(td)[1]
-    return n / (time.perf_counter() - t)
-
-
-def _inner_steps(env, n: int, actions: torch.Tensor) -> float:
-    """Our ``_step`` alone (MetaWorld step + building the output), without torchrl's step machinery."""
-    td = env.reset()
-    t = time.perf_counter()
-    for i in range(n):
-        if env._elapsed >= env.horizon:
-            td = env.reset()
-        td["action"] = actions[i]
-        env._step(td)
-    return n / (time.perf_counter() - t)
+    if loop in ("rollout", "rollout_break"):
+        env.rollout(len(actions), _policy(actions), auto_reset=False, tensordict=td, break_when_any_done=loop == "rollout_break")
+    elif loop == "step+step_mdp":
+        for a in actions:
+            td.set("action", a)
+            td = step_mdp(env.step(td))
+    elif loop == "step_and_maybe_reset":
+        for a in actions:
+            td.set("action", a)
+            td = env.step_and_maybe_reset(td)[1]
+    elif loop == "inner _step":  # our _step alone (MetaWorld step + building the output), no torchrl machinery
+        for a in actions:
+            td.set("action", a)
+            env._step(td)
+    else:
+        raise ValueError(f"unknown loop {loop!r}; loops: {LOOPS}")
+    return len(actions) / (time.perf_counter() - t), env.raw_obs
 
 
 def _policy_check(episodes: int) -> None:
@@ -87,7 +103,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--task", default="pick-place-v3")
     parser.add_argument("--steps", type=int, default=2000, help="steps per round for the step-rate figures")
-    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (median reported; >= 5)")
     parser.add_argument("--frames", type=int, default=100, help="frames per render-quality figure")
     parser.add_argument(
         "--policy-check",
@@ -97,7 +113,12 @@ def main() -> None:
         help="instead: run MetaWorld's scripted policies through the env on the 15 ML10 tasks (state only, "
         "goal hidden in the output; the policy reads env.raw_obs) and print successes",
     )
+    parser.add_argument("--state-only", action="store_true", help="only the state-only step rates")
     args = parser.parse_args()
+    if args.rounds < 5:
+        parser.error(f"--rounds must be >= 5 (a median of fewer interleaved rounds is noise), got {args.rounds}")
+    if args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
     torch.set_num_threads(1)
     if args.policy_check:
         _policy_check(args.policy_check)
@@ -112,26 +133,47 @@ def main() -> None:
     actions_t = torch.from_numpy(actions)
 
     # ---------------------------------------------------------------- step rate, state only
-    # the same variation, start state and actions on both sides: identical physics (contacts cost time)
+    # the same variation, start state and actions on both sides: identical physics (contacts cost time).
+    # Horizons past the round length: no reset inside a timed round on either side.
     variation = _make_variations(args.task, False, 0)[0]
     raw = ALL_V3_ENVIRONMENTS[args.task]()
     raw.set_task(variation)
-    env = MetaWorldWrapper(ALL_V3_ENVIRONMENTS[args.task](), tasks=[variation], cameras=(), seed=0)
-    raw_rates, env_rates, inner_rates = [], [], []
+    raw.max_path_length = args.steps + 1
+    env = MetaWorldWrapper(
+        ALL_V3_ENVIRONMENTS[args.task](), tasks=[variation], cameras=(), horizon=args.steps + 1, seed=0
+    )
+    rates = {name: [] for name in ("raw", *LOOPS)}
+    same = True
     for _ in range(args.rounds):
-        raw_rates.append(_raw_steps(raw, args.steps, actions))
-        env_rates.append(_env_steps(env, args.steps, actions_t))
-        inner_rates.append(_inner_steps(env, args.steps, actions_t))
-    r, e, i = (statistics.median(x) for x in (raw_rates, env_rates, inner_rates))
+        rate, end_raw = _raw_steps(raw, actions)
+        rates["raw"].append(rate)
+        for loop in LOOPS:
+            rate, end = _env_steps(env, actions_t, loop)
+            rates[loop].append(rate)
+            same &= bool(np.allclose(end[:36], end_raw[:36], atol=1e-9))
+    r = statistics.median(rates["raw"])
+    print(f"[state only] {args.rounds} rounds x {args.steps} steps, same final state as raw: {same}; {_load()}")
     print(f"[state only] raw metaworld step(): {r:8.1f} steps/s  ({1e3 / r:.3f} ms/step)")
-    print(f"[state only] MetaWorldWrapper._step (our code + metaworld): {i:8.1f} steps/s  ({1e3 / i:.3f} ms/step)")
-    print(f"[state only] env.step_and_maybe_reset (+ torchrl machinery): {e:8.1f} steps/s  ({1e3 / e:.3f} ms/step)")
-    print(f"[state only] overhead of our _step over raw: {100 * (r / i - 1):.1f}% time per step")
-    print(f"[state only] overhead of step_and_maybe_reset over raw: {100 * (r / e - 1):.1f}% time per step")
+    for loop in LOOPS:
+        e = statistics.median(rates[loop])
+        overhead = statistics.median(100 * (a / b - 1) for a, b in zip(rates["raw"], rates[loop]))
+        print(f"[state only] {loop:22s}: {e:8.1f} steps/s  ({1e3 / e:.3f} ms/step)  overhead {overhead:5.1f}%")
+    # the same loops with MetaWorld's step replaced by a stub returning a fixed step output: the wrapper's and
+    # torchrl's own time per step (warm caches: a floor, far less noisy than a difference of two rates)
+    fixed = env.base_env.step(actions[0])
+    env.base_env.step = lambda action: fixed  # shadows the method on this instance only
+    stub = {loop: [] for loop in LOOPS}
+    for _ in range(args.rounds):
+        for loop in LOOPS:
+            stub[loop].append(1e6 / _env_steps(env, actions_t, loop)[0])
+    print(f"[physics stubbed] us per step: " + ", ".join(f"{k} {statistics.median(v):.0f}" for k, v in stub.items())
+          + f"; raw step {1e6 / r:.0f} us; {_load()}")
+    env.close()
+    if args.state_only:
+        return
 
     # ---------------------------------------------------------------- reset time
     n_reset = 20
-    env.close()
     env = MetaWorldEnv(args.task, cameras=(), seed=0)
     env.reset()
     t = time.perf_counter()
@@ -141,7 +183,7 @@ def main() -> None:
     t = time.perf_counter()
     for _ in range(n_reset):
         raw.reset()
-    print(f"[reset] raw metaworld reset: {1e3 * (time.perf_counter() - t) / n_reset:.1f} ms")
+    print(f"[reset] raw metaworld reset: {1e3 * (time.perf_counter() - t) / n_reset:.1f} ms; {_load()}")
     env.close()
 
     # ---------------------------------------------------------------- frames
@@ -174,10 +216,10 @@ def main() -> None:
             e.close()
 
     # ---------------------------------------------------------------- full step with one 64x64 camera
-    env = MetaWorldEnv(args.task, cameras=("corner",), seed=0)
-    n = 300
-    rate = _env_steps(env, n, actions_t[:n])
-    print(f"[pixels] MetaWorldEnv step with corner 64x64 (fast): {rate:.1f} steps/s ({1e3 / rate:.1f} ms/step)")
+    env = MetaWorldEnv(args.task, cameras=("corner",), horizon=args.steps + 1, seed=0)
+    n = min(300, args.steps)  # at most 300 frames (the actions drawn above: --steps of them)
+    rate, _ = _env_steps(env, actions_t[:n], "step_and_maybe_reset")
+    print(f"[pixels] MetaWorldEnv step with corner 64x64 (fast): {rate:.1f} steps/s ({1e3 / rate:.1f} ms/step); {_load()}")
     env.close()
 
 

@@ -1,15 +1,22 @@
 """Benchmark RobosuiteEnv against raw robosuite: step rate, reset time, frame cost (prints figures; not a test).
 
-Measures, with rounds interleaved (raw, ours, raw, ours, ...) so that background load hits both alike:
+Measures, with rounds interleaved (raw, ours, raw, ours, ...) in one process so that background load hits both
+alike, and reports medians over the rounds:
 
-1. env steps/s, raw ``robosuite.make(...).step`` vs ``RobosuiteEnv.rollout`` (the full TorchRL path: spec
-   checks, TensorDict building, ``step_mdp``), state-only and with 2 x 84^2 cameras, both at the fast quality;
+1. env steps/s, raw ``robosuite.make(...).step`` vs ``RobosuiteEnv`` driven four ways: ``rollout`` (no early
+   stop, the default ``break_when_any_done=True``), a hand loop of ``env.step`` + ``step_mdp`` and one of
+   ``env.step_and_maybe_reset``; state-only and with 2 x 84^2 cameras (fast quality). Both sides replay the same
+   float32 actions from the same seeded start (the final states are compared: same physics, same contacts), and
+   no reset is timed. The overhead is the median over rounds of ``raw rate / our rate - 1``;
 2. reset time, ``hard_reset=True`` vs ``False``;
 3. step time with 2 x 84^2 cameras, render_quality ``"default"`` vs ``"fast"`` (and the mean frame difference).
 
+The load average (``os.getloadavg``) is printed with the figures: on a shared machine only ratios measured
+side by side mean something.
+
 Usage::
 
-    python benchmarks/bench_robosuite_env.py --steps 200 --rounds 3
+    OMP_NUM_THREADS=1 python benchmarks/bench_robosuite_env.py --steps 200 --rounds 5
 """
 from __future__ import annotations
 
@@ -22,21 +29,26 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torchrl.envs.utils import step_mdp  # noqa: E402
 
 from torchrl_skills.envs import _gl  # noqa: E402
 from torchrl_skills.envs.robosuite import RobosuiteEnv  # noqa: E402
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
+#: how RobosuiteEnv is driven: name -> loop(env, td, actions) running len(actions) steps from a reset td
+LOOPS = ("rollout", "rollout_break", "step+step_mdp", "step_and_maybe_reset")
+SEED = 0
 
 
-def raw_env(task, cameras, size, fast, hard_reset=False):
+def raw_env(task, cameras, size, fast, hard_reset=False, seed=SEED):
     import mujoco
     import robosuite
 
     env = robosuite.make(
         task, robots="Panda", has_renderer=False, has_offscreen_renderer=bool(cameras), use_camera_obs=bool(cameras),
         camera_names=list(cameras) or "agentview", camera_heights=size, camera_widths=size, ignore_done=True,
-        hard_reset=hard_reset,
+        hard_reset=hard_reset, seed=seed,
     )
     if fast and cameras:  # the same settings RobosuiteEnv applies, without its context guard
         ctx = env.sim._render_context_offscreen
@@ -49,33 +61,97 @@ def raw_env(task, cameras, size, fast, hard_reset=False):
     return env
 
 
-def time_raw(env, steps, rng):
-    actions = rng.uniform(-1, 1, size=(steps, 7))
+def _raw_reset(env):
+    # what RobosuiteWrapper.set_seed(SEED) + reset do: the shared rng reseeded in place
+    env.rng.bit_generator.state = np.random.default_rng(SEED).bit_generator.state
+    return env.reset()
+
+
+def time_raw(env, actions: np.ndarray) -> tuple[float, np.ndarray]:
+    _raw_reset(env)
     t0 = time.perf_counter()
     for a in actions:
-        env.step(a)
-    return steps / (time.perf_counter() - t0)
+        obs, *_ = env.step(a)
+    return len(actions) / (time.perf_counter() - t0), np.asarray(obs["robot0_eef_pos"])
 
 
-def time_ours(env, steps):
-    env.reset()
+def _policy(actions: torch.Tensor):
+    it = iter(actions)
+
+    def policy(td):
+        return td.set("action", next(it))
+
+    return policy
+
+
+def time_ours(env, actions: torch.Tensor, loop: str = "rollout") -> tuple[float, np.ndarray]:
+    """Steps/s of one loop over ``actions`` from a seeded reset (the reset is not timed)."""
+    env.set_seed(SEED)
+    td = env.reset()
+    n = len(actions)
     t0 = time.perf_counter()
-    env.rollout(steps, break_when_any_done=False)
-    return steps / (time.perf_counter() - t0)
+    if loop in ("rollout", "rollout_break"):
+        env.rollout(n, _policy(actions), auto_reset=False, tensordict=td, break_when_any_done=loop == "rollout_break")
+    elif loop == "step+step_mdp":
+        for a in actions:
+            td.set("action", a)
+            td = step_mdp(env.step(td))
+    elif loop == "step_and_maybe_reset":
+        for a in actions:
+            td.set("action", a)
+            _, td = env.step_and_maybe_reset(td)
+    else:
+        raise ValueError(f"unknown loop {loop!r}; loops: {LOOPS}")
+    return n / (time.perf_counter() - t0), np.asarray(env.raw_obs["robot0_eef_pos"])
 
 
-def step_rates(task, cameras, size, steps, rounds):
-    rng = np.random.default_rng(0)
+def step_rates(task, cameras, size, steps, rounds, loops=LOOPS):
+    actions_t = torch.from_numpy(np.random.default_rng(SEED).uniform(-1, 1, size=(steps, 7)).astype(np.float32))
+    actions = actions_t.numpy().astype(np.float64)  # the float64 values our env hands robosuite
     raw = raw_env(task, cameras, size, fast=True)
-    ours = RobosuiteEnv(task, cameras=cameras, image_size=size, horizon=10 * steps, seed=0)
-    r_raw, r_ours = [], []
+    ours = RobosuiteEnv(task, cameras=cameras, image_size=size, horizon=10 * steps, seed=SEED)
+    rates = {name: [] for name in ("raw", *loops)}
+    same_physics = True
     for _ in range(rounds):
-        r_raw.append(time_raw(raw, steps, rng))
-        r_ours.append(time_ours(ours, steps))
+        rate, end_raw = time_raw(raw, actions)
+        rates["raw"].append(rate)
+        for loop in loops:
+            rate, end = time_ours(ours, actions_t, loop)
+            rates[loop].append(rate)
+            same_physics &= bool(np.allclose(end, end_raw, atol=1e-9))
     raw.close()
     ours.close()
-    med_raw, med_ours = statistics.median(r_raw), statistics.median(r_ours)
-    return {"raw_steps_per_s": med_raw, "ours_steps_per_s": med_ours, "overhead_pct": 100 * (med_raw / med_ours - 1)}
+    out = {"steps_per_round": steps, "rounds": rounds, "same_final_state_as_raw": same_physics}
+    out["raw_steps_per_s"] = statistics.median(rates["raw"])
+    for loop in loops:
+        # per-round ratio (raw and ours measured back to back), then the median over rounds
+        ratios = [r / o - 1 for r, o in zip(rates["raw"], rates[loop])]
+        out[loop] = {"steps_per_s": statistics.median(rates[loop]), "overhead_pct": 100 * statistics.median(ratios)}
+    out["loadavg_1_5_15"] = os.getloadavg()
+    return out
+
+
+def stubbed_cost_us(task, steps, rounds, loops=LOOPS):
+    """Time per step of each loop with robosuite's step replaced by a stub returning a fixed observation.
+
+    What is left is the wrapper's and torchrl's own time per step (in us), with warm caches: a floor, and far
+    less noisy on a loaded machine than the difference of two step rates. ``stub`` is the stub call alone.
+    """
+    env = RobosuiteEnv(task, cameras=(), horizon=10 * steps, seed=SEED)
+    env.reset()
+    obs = env.base_env._get_observations()
+    env.base_env.step = lambda action: (obs, 0.0, False, {})  # shadows the method on this instance only
+    actions = torch.zeros(steps, 7)
+    times = {name: [] for name in ("stub", *loops)}
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for a in actions.numpy():
+            env.base_env.step(a)
+        times["stub"].append((time.perf_counter() - t0) / steps)
+        for loop in loops:
+            times[loop].append(1 / time_ours(env, actions, loop)[0])
+    env.close()
+    return {name: 1e6 * statistics.median(v) for name, v in times.items()}
 
 
 def reset_times(task, resets):
@@ -95,9 +171,10 @@ def quality(task, steps, rounds):
     envs = {q: RobosuiteEnv(task, cameras=CAMERAS, image_size=84, render_quality=q, horizon=10 * steps, seed=0)
             for q in ("default", "fast")}
     times = {q: [] for q in envs}
+    actions = torch.from_numpy(np.random.default_rng(SEED).uniform(-1, 1, size=(steps, 7)).astype(np.float32))
     for _ in range(rounds):
         for q, env in envs.items():
-            times[q].append(1 / time_ours(env, steps))
+            times[q].append(1 / time_ours(env, actions)[0])
     for env in envs.values():
         env.set_seed(0)
     frames = {q: env.reset()[("observation", "image")].float() for q, env in envs.items()}
@@ -113,17 +190,26 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="Lift")
     parser.add_argument("--steps", type=int, default=200, help="steps per timed round")
-    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds (median reported)")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (median reported; >= 5)")
     parser.add_argument("--resets", type=int, default=3)
     parser.add_argument("--json", default=None, help="also write the figures to this file")
+    parser.add_argument("--state-only", action="store_true", help="only the state-only step rates")
     args = parser.parse_args(argv)
+    if args.rounds < 5:
+        parser.error(f"--rounds must be >= 5 (a median of fewer interleaved rounds is noise), got {args.rounds}")
+    torch.set_num_threads(1)
     results = {
         "state_only": step_rates(args.task, (), 84, args.steps, args.rounds),
-        "cameras_2x84_fast": step_rates(args.task, CAMERAS, 84, max(args.steps // 4, 10), args.rounds),
-        "reset_s": reset_times(args.task, args.resets),
-        "render_quality_2x84": quality(args.task, max(args.steps // 4, 10), args.rounds),
-        "live_render_contexts_at_end": _gl.live_render_contexts(),
+        "state_only_physics_stubbed_us_per_step": stubbed_cost_us(args.task, 1000, args.rounds),
     }
+    if not args.state_only:
+        results["cameras_2x84_fast"] = step_rates(
+            args.task, CAMERAS, 84, max(args.steps // 4, 10), args.rounds, loops=("rollout", "step+step_mdp")
+        )
+        results["reset_s"] = reset_times(args.task, args.resets)
+        results["render_quality_2x84"] = quality(args.task, max(args.steps // 4, 10), args.rounds)
+        results["live_render_contexts_at_end"] = _gl.live_render_contexts()
+    results["loadavg_1_5_15_at_end"] = os.getloadavg()
     text = json.dumps(results, indent=2)
     print(text)
     if args.json:

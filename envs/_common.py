@@ -12,11 +12,15 @@ from typing import Any
 
 import numpy as np
 import torch
+from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite
 
 from torchrl_skills import keys
 
 __all__ = [
+    "EMPTY_SIZE",
+    "FastStepMixin",
+    "action_array",
     "RENDER_QUALITIES",
     "OBJECT_STATE_LAYOUTS",
     "OBJECT_STATE_SLOTS",
@@ -26,7 +30,14 @@ __all__ = [
     "check_object_state_layout",
     "check_render_quality",
     "done_spec",
+    "flag",
+    "float_scalar",
+    "output_device",
+    "step_output",
 ]
+
+#: ``torch.Size([])``, the batch size of every output of both wrappers (built once).
+EMPTY_SIZE = torch.Size([])
 
 #: ``render_quality`` values of both wrappers: ``"fast"`` (MSAA and reflections off) or ``"default"``.
 RENDER_QUALITIES = ("fast", "default")
@@ -130,6 +141,110 @@ def done_spec(device) -> Composite:
     return Composite(
         {keys.DONE: flag(), keys.TERMINATED: flag(), keys.TRUNCATED: flag()}, shape=(), device=device
     )
+
+
+def flag(value: bool) -> torch.Tensor:
+    """A fresh bool tensor of shape ``(1,)`` (``from_numpy``: about 3x cheaper than ``torch.tensor([value])``).
+
+    Examples:
+        >>> flag(True)
+        tensor([True])
+    """
+    return torch.from_numpy(np.array([bool(value)]))
+
+
+def float_scalar(value: float) -> torch.Tensor:
+    """A fresh float32 tensor of shape ``(1,)``, the value rounded as ``torch.tensor([value], dtype=torch.float32)``.
+
+    Examples:
+        >>> float_scalar(0.5)
+        tensor([0.5000])
+    """
+    return torch.from_numpy(np.array([value], dtype=np.float32))
+
+
+def output_device(device) -> torch.device | None:
+    """The device to build output TensorDicts on directly: ``device`` when it is the CPU, else ``None``.
+
+    Outputs carry the env's device, as torchrl's own wrappers do; without it
+    :meth:`~torchrl.envs.EnvBase.step_and_maybe_reset` (hence ``rollout``) casts every step's tensordict
+    to the env's device. Non-CPU outputs are built on the CPU and moved once (see :func:`step_output`).
+    """
+    if device is None:
+        return None
+    if not isinstance(device, torch.device):
+        device = torch.device(device)
+    return device if device.type == "cpu" else None
+
+
+def action_array(action: torch.Tensor) -> np.ndarray:
+    """The numpy view of an action tensor (detached and moved to the CPU only when it needs it)."""
+    if action.requires_grad:
+        action = action.detach()
+    if action.device.type != "cpu":
+        action = action.cpu()
+    return action.numpy()
+
+
+def step_output(observation: dict, root: dict, others, device) -> TensorDictBase:
+    """Build one reset / step output TensorDict from already-validated tensors, with no per-entry checks.
+
+    Args:
+        observation: the entries of the ``"observation"`` sub-tensordict (name -> tensor), unbatched.
+        root: the root entries (key -> tensor or ``NonTensorData``). The ``"observation"`` sub-tensordict
+            goes first, or where ``root`` holds an ``"observation"`` placeholder (any value).
+        others: ``(nested key, tensor)`` pairs set afterwards (images mapped outside ``"observation"``).
+        device: the env's device.
+
+    Returns:
+        a TensorDict with batch size ``()`` on ``device`` (built on the CPU and moved for another device).
+
+    Examples:
+        >>> td = step_output({"state": torch.zeros(3)}, {"success": flag(False)}, [], "cpu")
+        >>> td["observation", "state"].shape, td.device
+        (torch.Size([3]), device(type='cpu'))
+    """
+    cpu = output_device(device)
+    sub = TensorDict._new_unsafe(observation, batch_size=EMPTY_SIZE, device=cpu)
+    if keys.OBSERVATION in root:  # a placeholder: keeps its place in the key order
+        data = dict(root)
+        data[keys.OBSERVATION] = sub
+    else:
+        data = {keys.OBSERVATION: sub, **root}
+    out = TensorDict._new_unsafe(data, batch_size=EMPTY_SIZE, device=cpu)
+    for key, value in others:
+        out.set(key, value)
+    if cpu is None and device is not None:
+        out = out.to(device)
+    return out
+
+
+class FastStepMixin:
+    """Skips torchrl's per-step output post-processing for wrappers whose ``_step`` already writes it right.
+
+    :meth:`EnvBase._step_proc_data <torchrl.envs.EnvBase>` reshapes every reward to its spec's shape and
+    fills in missing ``done`` / ``terminated`` / ``truncated`` entries, each step. The wrappers of this package
+    always write a float32 ``(1,)`` reward and all three bool ``(1,)`` flags, so there is nothing to fix: the
+    check is skipped unless ``run_type_checks=True`` (then torchrl's full check, type checks included, runs).
+    ``check_env_specs`` validates the same outputs against the specs.
+    """
+
+    def _step_proc_data(self, next_tensordict_out):
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
+
+    def _language_data(self) -> NonTensorData:
+        """One ``NonTensorData`` of ``language_instruction``, shared by the outputs (a new one costs ~4 us a step).
+
+        Rebuilt when ``language_instruction`` is reassigned, or when a consumer locked the shared one.
+        """
+        text = self.language_instruction
+        cached = self.__dict__.get("_language_cache")
+        if cached is None or cached[0] != text or cached[1].is_locked:
+            cached = (text, NonTensorData(text, batch_size=EMPTY_SIZE, device=output_device(self.device)))
+            self.__dict__["_language_cache"] = cached
+        return cached[1]
 
 
 def apply_shift_knobs(

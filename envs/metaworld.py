@@ -40,6 +40,10 @@ Rendering goes through gymnasium's ``OffScreenViewer``, guarded by :mod:`torchrl
 several live envs render correctly, closing one leaves the others intact, and the interpreter exits
 without EGL errors. ``render_quality="fast"`` (default) turns MSAA, reflections and shadows off.
 
+Per step, outputs are built from fresh numpy buffers in unchecked TensorDicts on the env's device, and
+torchrl's output post-processing is skipped (:class:`~torchrl_skills.envs._common.FastStepMixin`);
+``benchmarks/bench_metaworld_env.py`` measures what is left against raw MetaWorld.
+
 Reference:
     Yu et al., "Meta-World: A Benchmark and Evaluation for Multi-Task and Meta Reinforcement Learning",
     CoRL 2019 (https://arxiv.org/abs/1910.10897); v3 tasks from https://github.com/Farama-Foundation/Metaworld.
@@ -62,10 +66,15 @@ from torchrl.envs.common import _EnvWrapper
 from torchrl_skills import keys
 from torchrl_skills.envs._common import (  # noqa: F401 - RENDER_QUALITIES is re-exported
     RENDER_QUALITIES,
+    FastStepMixin,
     apply_shift_knobs,
     assign_camera_keys,
     check_render_quality,
     done_spec,
+    action_array,
+    flag,
+    float_scalar,
+    step_output,
 )
 
 __all__ = [
@@ -377,11 +386,6 @@ def metaworld_camera_keys(cameras: Sequence[str], image_keys: Mapping[str, Any] 
     return assign_camera_keys(cameras, image_keys, lambda cam: cam in _WRIST_CAMERAS)
 
 
-def _flag(value: bool) -> torch.Tensor:
-    """A fresh bool tensor of shape (1,) (from_numpy: ~4x cheaper than torch.tensor([value]))."""
-    return torch.from_numpy(np.array([bool(value)]))
-
-
 def _check_image_size(image_size) -> tuple[int, int]:
     if isinstance(image_size, (int, np.integer)):
         h = w = int(image_size)
@@ -394,7 +398,7 @@ def _check_image_size(image_size) -> tuple[int, int]:
     return h, w
 
 
-class MetaWorldWrapper(_EnvWrapper):
+class MetaWorldWrapper(FastStepMixin, _EnvWrapper):
     """A live MetaWorld v3 env as a TorchRL env (pixels, proprio, object state, success, language).
 
     See the module docstring for the key layout. ``reward`` is MetaWorld's dense reward; ``success`` is
@@ -630,18 +634,25 @@ class MetaWorldWrapper(_EnvWrapper):
     def _fill_goal(self, obs: np.ndarray) -> np.ndarray:
         raw = np.array(obs, dtype=np.float64)
         raw[-3:] = self._env._get_pos_goal()
-        self.raw_obs = raw
+        self.__dict__["raw_obs"] = raw  # past nn.Module.__setattr__: this runs every step
         return raw
 
     def _split_obs(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        goal = raw[36:39] if self.goal_observable else np.zeros(3)
+        # slices written into float32 arrays in place (the float64 -> float32 rounding of concatenate + astype)
         if self.include_previous_frame:
-            state = np.concatenate([raw[0:4], raw[18:22]])
-            obj = np.concatenate([raw[4:18], raw[22:36], goal])
+            state = np.empty(8, dtype=np.float32)
+            state[0:4], state[4:8] = raw[0:4], raw[18:22]
+            obj = np.empty(31, dtype=np.float32)
+            obj[0:14], obj[14:28] = raw[4:18], raw[22:36]
         else:
-            state = raw[0:4]
-            obj = np.concatenate([raw[4:18], goal])
-        return state.astype(np.float32), obj.astype(np.float32)
+            state = raw[0:4].astype(np.float32)
+            obj = np.empty(17, dtype=np.float32)
+            obj[0:14] = raw[4:18]
+        if self.goal_observable:
+            obj[-3:] = raw[36:39]
+        else:
+            obj[-3:] = 0.0
+        return state, obj
 
     def _render(self, cam: str) -> torch.Tensor:
         # OffScreenViewer flips MuJoCo's bottom-up rows; rotate upside-down cameras by 180 degrees
@@ -657,10 +668,11 @@ class MetaWorldWrapper(_EnvWrapper):
         return self._render(camera).permute(1, 2, 0).numpy()
 
     def _read_obs(self, raw: np.ndarray, success: bool, extra: dict | None = None) -> TensorDict:
-        # built with _new_unsafe (no per-entry validation): this runs every step, next to a ~1 ms physics step
+        # unchecked TensorDicts (step_output): this runs every step, next to a ~1 ms physics step.
+        # extra: the step's reward and flags; None for a reset (flags all False)
         state, obj = self._split_obs(raw)
         observation = {keys.STATE[1]: torch.from_numpy(state), keys.OBJECT_STATE[1]: torch.from_numpy(obj)}
-        root = {keys.SUCCESS: _flag(success)}
+        root = {keys.SUCCESS: flag(success)}
         others = []
         for cam in self.cameras:
             key, image = self.image_keys[cam], self._render(cam)
@@ -670,27 +682,13 @@ class MetaWorldWrapper(_EnvWrapper):
                 others.append((key, image))
         if self.task_id is not None:
             root[keys.TASK_ID] = torch.from_numpy(np.array([self.task_id], dtype=np.int64))
-        if extra:
+        if extra is not None:
             root.update(extra)
-        root[keys.OBSERVATION] = TensorDict._new_unsafe(observation, batch_size=torch.Size([]))
+        root[keys.OBSERVATION] = None  # placeholder (step_output): the key order of the landed outputs
         root[keys.LANGUAGE] = self._language_data()
-        out = TensorDict._new_unsafe(root, batch_size=torch.Size([]))
-        for key, image in others:
-            out.set(key, image)
-        if self.device is not None and self.device.type != "cpu":
-            out = out.to(self.device)
-        return out
-
-    def _language_data(self):
-        # one NonTensorData shared by every step's output (3x cheaper than set_non_tensor each step);
-        # rebuilt if language_instruction is reassigned
-        from tensordict import NonTensorData
-
-        cached = self.__dict__.get("_language_cache")
-        if cached is None or cached[0] != self.language_instruction:
-            cached = (self.language_instruction, NonTensorData(self.language_instruction, batch_size=[]))
-            self._language_cache = cached
-        return cached[1]
+        if extra is None:  # a reset
+            root[keys.DONE], root[keys.TERMINATED], root[keys.TRUNCATED] = flag(False), flag(False), flag(False)
+        return step_output(observation, root, others, self.device)
 
     def _apply_shifts(self) -> None:
         if self.camera_shift is None and self.color_shift is None:
@@ -710,23 +708,22 @@ class MetaWorldWrapper(_EnvWrapper):
         obs, _ = self._env.reset()
         self._apply_shifts()
         self._elapsed = 0
-        out = self._read_obs(self._fill_goal(obs), success=False)
-        out.update(self.full_done_spec.zero())
-        return out
+        return self._read_obs(self._fill_goal(obs), success=False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(keys.ACTION).detach().cpu().numpy()
-        action = np.clip(action, -1.0, 1.0)
+        # np.clip's values (NaN kept), with two ufunc calls instead of np.clip's Python dispatch
+        action = np.minimum(np.maximum(action_array(tensordict.get(keys.ACTION)), -1.0), 1.0)
         obs, reward, _, _, info = self._env.step(action)
-        self._elapsed += 1
+        attrs = self.__dict__  # past nn.Module.__setattr__
+        attrs["_elapsed"] = elapsed = attrs["_elapsed"] + 1
         success = bool(info["success"])
         terminated = success and self.terminate_on_success
-        truncated = self._elapsed >= self.horizon and not terminated
+        truncated = elapsed >= self.horizon and not terminated
         extra = {
-            keys.REWARD: torch.from_numpy(np.array([reward], dtype=np.float32)),
-            keys.TERMINATED: _flag(terminated),
-            keys.TRUNCATED: _flag(truncated),
-            keys.DONE: _flag(terminated or truncated),
+            keys.REWARD: float_scalar(reward),
+            keys.TERMINATED: flag(terminated),
+            keys.TRUNCATED: flag(truncated),
+            keys.DONE: flag(terminated or truncated),
         }
         return self._read_obs(self._fill_goal(obs), success=success, extra=extra)
 

@@ -58,6 +58,10 @@ Performance notes (2-core CPU, llvmpipe): ``hard_reset=False`` (default) resets 
 2.2 s; ``render_quality="fast"`` (default) turns MSAA and reflections off, a step with two 84x84 cameras
 drops from about 110 ms to 27 ms; ``cameras=()`` gives a state-only env that never renders. Several envs
 can live in one process: their render contexts are guarded (see :mod:`torchrl_skills.envs._gl`).
+Per step the wrapper reads robosuite's own step observation once, builds its outputs from fresh numpy
+buffers in unchecked TensorDicts on the env's device, and skips torchrl's output post-processing
+(:class:`~torchrl_skills.envs._common.FastStepMixin`); ``benchmarks/bench_robosuite_env.py`` measures what
+is left against raw robosuite, and compares ``rollout`` with hand loops.
 """
 from __future__ import annotations
 
@@ -78,11 +82,16 @@ from torchrl_skills.envs._common import (
     OBJECT_STATE_DIM,
     OBJECT_STATE_LAYOUTS,
     OBJECT_STATE_SLOTS,
+    FastStepMixin,
     apply_shift_knobs,
     assign_camera_keys,
     check_object_state_layout,
     check_render_quality,
     done_spec,
+    action_array,
+    flag,
+    float_scalar,
+    step_output,
 )
 from torchrl_skills.envs.experts.tasks import ROBOSUITE_TASKS, TASK_ENVS, PickPlacePlan, build_plan, robosuite_env_name
 from torchrl_skills.envs.shifts import CameraOrbit, ColorRandomizer
@@ -136,8 +145,17 @@ def camera_keys(cameras: Sequence[str], image_keys: Mapping[str, Any] | None = N
     return assign_camera_keys(cameras, image_keys, lambda cam: "eye_in_hand" in cam)
 
 
+_S_OBJ_POS, _S_OBJ_QUAT, _S_OBJ_TO_EEF, _S_TARGET, _S_TARGET_TO_OBJ, _S_SECOND_POS, _S_SECOND_QUAT = (
+    OBJECT_STATE_SLOTS[name]
+    for name in ("object_pos", "object_quat", "object_to_eef", "target_pos", "target_to_object", "second_pos", "second_quat")
+)
+
+
 def slot_object_state(plan: PickPlacePlan, env, raw: Mapping[str, np.ndarray]) -> np.ndarray:
     """The 23-d slot-layout object state (:data:`OBJECT_STATE_SLOTS`) of a task plan, from a raw robosuite obs.
+
+    Runs every step: the entries are written into one float32 array (differences taken in float64, then
+    every entry rounded to float32 once).
 
     Args:
         plan: the task's plan (``env.task_plan`` of a :class:`RobosuiteWrapper`).
@@ -147,25 +165,27 @@ def slot_object_state(plan: PickPlacePlan, env, raw: Mapping[str, np.ndarray]) -
     Returns:
         a float32 array of shape ``(23,)``.
     """
-    out = np.zeros(OBJECT_STATE_DIM, dtype=np.float64)
+    out = np.empty(OBJECT_STATE_DIM, dtype=np.float32)
     pos = np.asarray(raw[f"{plan.obj}_pos"], dtype=np.float64)
     target = plan.place_target(env, raw)
-    out[OBJECT_STATE_SLOTS["object_pos"]] = pos
-    out[OBJECT_STATE_SLOTS["object_quat"]] = raw[f"{plan.obj}_quat"]
-    out[OBJECT_STATE_SLOTS["object_to_eef"]] = pos - np.asarray(raw["robot0_eef_pos"], dtype=np.float64)
-    out[OBJECT_STATE_SLOTS["target_pos"]] = target
-    out[OBJECT_STATE_SLOTS["target_to_object"]] = target - pos
+    out[_S_OBJ_POS] = pos
+    out[_S_OBJ_QUAT] = raw[f"{plan.obj}_quat"]
+    out[_S_OBJ_TO_EEF] = pos - np.asarray(raw["robot0_eef_pos"], dtype=np.float64)
+    out[_S_TARGET] = target
+    out[_S_TARGET_TO_OBJ] = target - pos
     if plan.second_obj is not None:
-        out[OBJECT_STATE_SLOTS["second_pos"]] = raw[f"{plan.second_obj}_pos"]
-        out[OBJECT_STATE_SLOTS["second_quat"]] = raw[f"{plan.second_obj}_quat"]
-    return out.astype(np.float32)
+        out[_S_SECOND_POS] = raw[f"{plan.second_obj}_pos"]
+        out[_S_SECOND_QUAT] = raw[f"{plan.second_obj}_quat"]
+    else:
+        out[_S_SECOND_POS.start:] = 0.0
+    return out
 
 
 def _default_instruction(task: str) -> str:
     return " ".join(re.findall(r"[A-Z][a-z]*|[a-z]+|\d+", task)).lower()
 
 
-class RobosuiteWrapper(_EnvWrapper):
+class RobosuiteWrapper(FastStepMixin, _EnvWrapper):
     """A live robosuite env as a TorchRL env (keys, flags and GL handling described in the module doc).
 
     GitHub: https://github.com/ARISE-Initiative/robosuite
@@ -332,7 +352,17 @@ class RobosuiteWrapper(_EnvWrapper):
                 "which this env does not make (use_object_obs=False?); keep use_object_obs=True or pass object_state_layout='raw'"
             )
         self._has_object_state = self.object_state_layout == "slots" or "object-state" in obs
-        state_dim = int(sum(np.size(obs[k]) for k in self.proprio_keys))
+        # where each state key goes in ("observation", "state"): filled in place each step (no concatenate)
+        self._state_slices, start = [], 0
+        for k in self.proprio_keys:
+            self._state_slices.append((k, slice(start, start + int(np.size(obs[k])))))
+            start += int(np.size(obs[k]))
+        self._state_dim = state_dim = start
+        # images under "observation" go into its sub-tensordict; any other key is set afterwards
+        self._nested_image_keys = {
+            cam: key[1] for cam, key in self.image_keys.items()
+            if isinstance(key, tuple) and len(key) == 2 and key[0] == keys.OBSERVATION
+        }
         observation = Composite(
             {keys.STATE[1]: Unbounded(shape=(state_dim,), dtype=torch.float32, device=self.device)},
             shape=(),
@@ -396,26 +426,47 @@ class RobosuiteWrapper(_EnvWrapper):
             return slot_object_state(self.task_plan, self._env, obs)
         return np.asarray(obs["object-state"], dtype=np.float32)
 
+    def _state(self, obs: dict) -> np.ndarray:
+        # the state keys written in place into one float32 array (the same float64 -> float32 rounding
+        # as concatenating, then casting)
+        state = np.empty(self._state_dim, dtype=np.float32)
+        for key, sl in self._state_slices:
+            state[sl] = obs[key]
+        return state
+
     def _read_image(self, image: np.ndarray) -> torch.Tensor:
         if self._flip:
             image = image[::-1]
         return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
 
-    def _read_obs(self, obs: dict, success: bool) -> TensorDictBase:
-        state = np.concatenate([np.atleast_1d(obs[k]) for k in self.proprio_keys]).astype(np.float32)
-        observation = {keys.STATE[1]: torch.from_numpy(state)}
+    def _read_obs(self, obs: dict, success: bool, flags: dict | None = None) -> TensorDictBase:
+        """The output TensorDict of a reset (``flags=None``: done flags all False) or a step.
+
+        Runs every step: one float32 array per low-dimensional entry filled in place, one
+        ``torch.from_numpy`` each, and one unchecked TensorDict per level (the specs are checked by
+        ``check_env_specs`` in the tests instead).
+        """
+        observation = {keys.STATE[1]: torch.from_numpy(self._state(obs))}
         if self._has_object_state:
             observation[keys.OBJECT_STATE[1]] = torch.from_numpy(self._object_state(obs))
-        data = {keys.OBSERVATION: observation, keys.SUCCESS: torch.tensor([success])}
-        out = TensorDict(data, batch_size=[])
+        root, others = {keys.SUCCESS: flag(success)}, []
         for cam, key in self.image_keys.items():
-            out.set(key, self._read_image(obs[f"{cam}_image"]))
-        out.set_non_tensor(keys.LANGUAGE, self.language_instruction)
+            image = self._read_image(obs[f"{cam}_image"])
+            name = self._nested_image_keys.get(cam)
+            if name is not None:
+                observation[name] = image
+            elif isinstance(key, str):
+                root[key] = image
+            else:
+                others.append((key, image))
+        root[keys.LANGUAGE] = self._language_data()
         if self.task_id is not None:
-            out.set(keys.TASK_ID, torch.tensor([self.task_id], dtype=torch.int64))
-        if self.device is not None and self.device.type != "cpu":
-            out = out.to(self.device)
-        return out
+            root[keys.TASK_ID] = torch.from_numpy(np.array([self.task_id], dtype=np.int64))
+        if flags is None:
+            root[keys.DONE], root[keys.TERMINATED], root[keys.TRUNCATED] = flag(False), flag(False), flag(False)
+        else:
+            root.update(flags)
+        return step_output(observation, root, others, self.device)
 
     def _apply_shifts(self) -> bool:
         sim = self._env.sim
@@ -445,24 +496,25 @@ class RobosuiteWrapper(_EnvWrapper):
             obs = self._env._get_observations(force_update=True)
         self._start_episode(obs)
         self._elapsed = 0
-        out = self._read_obs(obs, self._success())
-        out.update(self.full_done_spec.zero())
-        return out
+        return self._read_obs(obs, self._success())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(keys.ACTION).detach().cpu().numpy().astype(np.float64)
-        obs, reward, _, _ = self._env.step(action)
-        self.raw_obs = obs
-        self._elapsed += 1
+        action = action_array(tensordict.get(keys.ACTION)).astype(np.float64)
+        obs, reward, _, _ = self._env.step(action)  # robosuite's step already gathered the observations
+        # plain attributes, set past nn.Module.__setattr__ (a few us each, every step)
+        attrs = self.__dict__
+        attrs["raw_obs"] = obs
+        attrs["_elapsed"] = elapsed = attrs["_elapsed"] + 1
         success = self._success()
         terminated = success and self.terminate_on_success
-        truncated = self._elapsed >= self.horizon and not terminated
-        out = self._read_obs(obs, success)
-        out.set(keys.REWARD, torch.tensor([float(reward)], dtype=torch.float32))
-        out.set(keys.TERMINATED, torch.tensor([terminated]))
-        out.set(keys.TRUNCATED, torch.tensor([truncated]))
-        out.set(keys.DONE, torch.tensor([terminated or truncated]))
-        return out
+        truncated = elapsed >= self.horizon and not terminated
+        flags = {
+            keys.REWARD: float_scalar(float(reward)),
+            keys.TERMINATED: flag(terminated),
+            keys.TRUNCATED: flag(truncated),
+            keys.DONE: flag(terminated or truncated),
+        }
+        return self._read_obs(obs, success, flags)
 
     def _set_seed(self, seed: int | None) -> None:
         """Seed resets: robosuite 1.5 shares ``env.rng`` with its placement samplers and robot init noise,
