@@ -223,7 +223,7 @@ def smoke() -> SkillsPipelineConfig:
 def cpu() -> SkillsPipelineConfig:
     """About 25 min on a 2-core CPU: state features (proprio + slot object state + task id), the suite's 8
     pretraining tasks (10 demos each) and 2 held-out variations (LiftHigh, PickPlaceCanToBreadBin; 10 demos each).
-    Pretrain each method once (40 epochs), finetune on each held-out task with 3 seeds (80 epochs of batch 2),
+    Pretrain each method once (40 epochs), finetune on each held-out task with 3 seeds (50 epochs of batch 2),
     20 rollouts after the last epoch. GMM std floor 0.05 (see BCModelConfig.min_scale)."""
     train = _suite("train")
     held = ["robosuite/LiftHigh", "robosuite/PickPlaceCanToBreadBin"]
@@ -235,11 +235,11 @@ def cpu() -> SkillsPipelineConfig:
         prise_loss=_prise_loss_config(decoder_weight=1.0),
         prise_bpe=_prise_bpe_config(vocab_size=200, min_frequency=5, max_token_length=20),
         prise_pretrain=OptimConfig(epochs=40, lr=1e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
-        prise_finetune=OptimConfig(epochs=80, lr=1e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1),
+        prise_finetune=OptimConfig(epochs=50, lr=1e-3, checkpoint_every=25, grad_clip=1.0, num_threads=1),
         pretrain=OptimConfig(epochs=40, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
-        finetune=OptimConfig(epochs=80, lr=3e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1),
+        finetune=OptimConfig(epochs=50, lr=3e-3, checkpoint_every=25, grad_clip=1.0, num_threads=1),
         pretrain_batch_size=4, finetune_batch_size=2, seeds=[95, 96, 97], pretrain_per_seed=False,
-        eval=EvalConfig(num_rollouts=20, max_steps=400, cameras=[], object_state_dim=0, every=80),
+        eval=EvalConfig(num_rollouts=20, max_steps=400, cameras=[], object_state_dim=0, every=50),
     )
 
 
@@ -257,6 +257,8 @@ def table1() -> SkillsPipelineConfig:
     cfg.prise_model = pretrain_prise._cpu_model(n, 23)
     cfg.pretrain_per_seed = True
     cfg.pretrain_epochs = [20, 40]
+    cfg.finetune = OptimConfig(epochs=80, lr=3e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1)
+    cfg.prise_finetune = OptimConfig(epochs=80, lr=1e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1)
     cfg.eval.every = 40
     return cfg
 
