@@ -58,8 +58,10 @@ class CollectDemosConfig:
     """fast (no MSAA/reflections) or default."""
     horizon: Optional[int] = None
     """Episode step budget (None: the task's registry horizon)."""
+    object_state_layout: str = "slots"
+    """robosuite object_state: "slots" (the 23-d task-agnostic layout) or "raw" (robosuite's per-task vector)."""
     object_state_dim: Optional[int] = None
-    """Pad object_state to this many dims (None: the largest over the tasks when they differ)."""
+    """"raw" only: pad object_state to this many dims (None: the largest over the tasks when they differ)."""
     resume: bool = True
     """Continue an interrupted collection in out_dir."""
     logger: str = "wandb"
@@ -125,7 +127,8 @@ def main(cfg: CollectDemosConfig) -> dict:
         cfg.out_dir, cfg.tasks, cfg.episodes_per_task, robot=cfg.robot, cameras=tuple(cfg.cameras),
         metaworld_cameras=tuple(cfg.metaworld_cameras), image_size=cfg.image_size, noise=cfg.noise,
         variation=variation, success_only=cfg.success_only, max_attempts=cfg.max_attempts, seed=cfg.seed,
-        render_quality=cfg.render_quality, horizon=cfg.horizon, object_state_dim=cfg.object_state_dim,
+        render_quality=cfg.render_quality, horizon=cfg.horizon, object_state_layout=cfg.object_state_layout,
+        object_state_dim=cfg.object_state_dim,
         resume=cfg.resume, extra_metadata={"config": config_to_dict(cfg)},
     )
     logger = make_logger(cfg.logger, Path(cfg.out_dir) / "logs", exp_name="collect-demos", config=config_to_dict(cfg))
