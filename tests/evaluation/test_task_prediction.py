@@ -2,7 +2,6 @@ import pytest
 import torch
 
 from torchrl_skills import keys
-from torchrl_skills.data import DemoDataset, DemoWriter
 from torchrl_skills.evaluation.task_prediction import (
     TaskClassifier, compressed_features, episode_folds, predict_tasks, proprio_history, split_episodes,
     step_features, task_prediction_metrics, train_classifier,
@@ -10,24 +9,12 @@ from torchrl_skills.evaluation.task_prediction import (
 from torchrl_skills.modules.skill_model import POSTERIOR_PARAM
 from torchrl_skills.modules.skills import make_skill_model
 from torchrl_skills.testing import make_dataset
-from torchrl_skills.testing.data import make_episode
+from torchrl_skills.testing.data import write_task_demos
 from torchrl_skills.testing.nets import tiny_skill_config
 
 
 def _write(root, num_tasks, per_task, *, separable, T=20):
-    """Episodes whose proprio is offset by 3·one_hot(task) (separable) or drawn alike for every task."""
-    with DemoWriter(root, metadata={"env": "synthetic"}) as w:
-        i = 0
-        for k in range(num_tasks):
-            for _ in range(per_task):
-                td = make_episode(T, seed=i, image_keys=(), object_dim=23)
-                if separable:
-                    off = torch.zeros(9)
-                    off[k] = 3.0
-                    td.set(keys.STATE, 0.3 * td.get(keys.STATE) + off)
-                w.add_episode(td, task=f"task_{k}", language=f"do task {k}")
-                i += 1
-    return DemoDataset.open(root)
+    return write_task_demos(root, num_tasks, per_task, separable=separable, T=T)
 
 
 def test_folds_are_stratified_and_seeded():

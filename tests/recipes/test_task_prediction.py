@@ -1,29 +1,15 @@
 import json
 
 import pytest
-import torch
 
-from torchrl_skills import keys
-from torchrl_skills.data import DemoWriter
 from torchrl_skills.recipes import task_prediction as TP
 from torchrl_skills.recipes.cli import make_config
 from torchrl_skills.testing import write_multitask_demos
-from torchrl_skills.testing.data import make_episode
+from torchrl_skills.testing.data import write_task_demos
 
 
 def _demos(root, num_tasks=3, per_task=6, *, separable=True, T=20):
-    """proprio offset by 3·one_hot(task) (separable) or alike for every task; object state alike either way."""
-    with DemoWriter(root, metadata={"env": "synthetic"}) as w:
-        i = 0
-        for k in range(num_tasks):
-            for _ in range(per_task):
-                td = make_episode(T, seed=i, image_keys=(), object_dim=23)
-                if separable:
-                    off = torch.zeros(9)
-                    off[k] = 3.0
-                    td.set(keys.STATE, 0.3 * td.get(keys.STATE) + off)
-                w.add_episode(td, task=f"suite/task_{k}", language=f"do task {k}")
-                i += 1
+    write_task_demos(root, num_tasks, per_task, separable=separable, T=T, task_prefix="suite/")
     return root
 
 

@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from torchrl_skills import keys
 
 __all__ = [
-    "make_episode", "make_dataset", "default_lengths", "write_multitask_demos",
+    "make_episode", "make_dataset", "default_lengths", "write_multitask_demos", "write_task_demos",
     "write_robomimic_hdf5", "write_libero_hdf5", "rotate_180", "flip_rows",
 ]
 
@@ -164,6 +164,38 @@ def write_multitask_demos(
                                    task=task, language=f"do {task}")
                 i += 1
     return root
+
+
+def write_task_demos(
+    root: str | os.PathLike, num_tasks: int = 3, per_task: int = 6, *, separable: bool = True, T: int = 20,
+    task_prefix: str = "",
+):
+    """Synthetic demos for task-identification tests: ``per_task`` episodes of length ``T`` per task
+    ``"<task_prefix>task_<k>"``; with ``separable`` the proprio is offset by 3·one_hot(k) (a single step tells the
+    task), otherwise every task's episodes are drawn alike. The 23-d object state is alike either way.
+
+    Returns:
+        the opened :class:`~torchrl_skills.data.DemoDataset`.
+
+    Examples:
+        >>> import tempfile
+        >>> write_task_demos(tempfile.mkdtemp() + "/d", num_tasks=2, per_task=1, T=4).num_episodes
+        2
+    """
+    from torchrl_skills.data import DemoDataset, DemoWriter
+
+    with DemoWriter(root, metadata={"env": "synthetic"}) as writer:
+        i = 0
+        for k in range(num_tasks):
+            for _ in range(per_task):
+                td = make_episode(T, seed=i, image_keys=(), object_dim=23)
+                if separable:
+                    off = torch.zeros(td.get(keys.STATE).shape[-1])
+                    off[k] = 3.0
+                    td.set(keys.STATE, 0.3 * td.get(keys.STATE) + off)
+                writer.add_episode(td, task=f"{task_prefix}task_{k}", language=f"do task {k}")
+                i += 1
+    return DemoDataset.open(root)
 
 
 def flip_rows(img: np.ndarray) -> np.ndarray:
