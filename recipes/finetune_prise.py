@@ -22,13 +22,14 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 from torchrl_skills.recipes.pretrain_prise import tokenizer_path
 from torchrl_skills.recipes.pretrain_skills import _check_task_ids
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, open_demos,
-    results_from_history, start_run,
+    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint,
+    open_demos, results_from_history, start_run,
 )
 
 log = logging.getLogger(__name__)
@@ -54,31 +55,20 @@ class TokenLossConfig:
 
 
 @dataclass
-class FinetunePriseConfig:
-    """finetune-prise: a pretrained PRISE run + one held-out task in, success per epoch out."""
+class FinetunePriseConfig(FinetuneRunConfig):
+    """finetune-prise: a pretrained PRISE run + one held-out task in, success per epoch out (the shared fields:
+    :class:`~torchrl_skills.utils.training.FinetuneRunConfig`; ``pretrained`` is a pretrain-prise checkpoint file or
+    run directory, whose tokenizers/ must be next to checkpoints/)."""
+
+    _job: ClassVar[str] = "finetune-prise"
 
     pretrained: str = "runs/prise/pretrain"
-    """pretrain-prise checkpoint file or run directory (its tokenizers/ must be next to checkpoints/)."""
-    pretrained_epoch: int = 0
-    """Which pretraining checkpoint (the PT of Table 1); 0 = the latest."""
-    data: DataConfig = field(default_factory=lambda: DataConfig(tasks=["robosuite/Lift"], batch_size=2))
-    """Demos of the held-out task."""
-    loss: TokenLossConfig = field(default_factory=TokenLossConfig)
-    """Token-policy loss."""
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5))
     """Epochs, lr (PRISE: 1e-4), seed."""
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    """Rollouts after each epoch."""
     log: LogConfig = field(default_factory=lambda: LogConfig(run_dir="runs/prise/finetune"))
-    """Run directory and logger."""
     method: str = "prise"
-    """Name of this method in results.csv."""
-
-    def __post_init__(self):
-        if not self.data.tasks:
-            raise ValueError("finetune-prise: set data.tasks=[<held-out task>] (the task to finetune on)")
-        if self.pretrained_epoch < 0:
-            raise ValueError(f"pretrained_epoch must be >= 0, got {self.pretrained_epoch}")
+    loss: TokenLossConfig = field(default_factory=TokenLossConfig)
+    """Token-policy loss."""
 
 
 def smoke() -> FinetunePriseConfig:

@@ -19,12 +19,14 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 from torchrl_skills import keys
 from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _check_task_ids
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, open_demos,
+    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint,
+    open_demos,
     results_from_history, start_run,
 )
 
@@ -32,31 +34,14 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class FinetuneSkillsConfig:
-    """finetune-skills: a pretrained checkpoint + one held-out task in, success per epoch out."""
+class FinetuneSkillsConfig(FinetuneRunConfig):
+    """finetune-skills: a pretrained checkpoint + one held-out task in, success per epoch out (the shared fields:
+    :class:`~torchrl_skills.utils.training.FinetuneRunConfig`)."""
 
-    pretrained: str = "runs/skills/pretrain"
-    """pretrain-skills checkpoint file or run directory."""
-    pretrained_epoch: int = 0
-    """Which pretraining checkpoint (the PT of Table 1); 0 = the latest."""
-    data: DataConfig = field(default_factory=lambda: DataConfig(tasks=["robosuite/Lift"], batch_size=2))
-    """Demos of the held-out task (paper: 50 demos, batch 2)."""
+    _job: ClassVar[str] = "finetune-skills"
+
     loss: SkillLossConfig = field(default_factory=lambda: SkillLossConfig(kl_k_weight=0.0, kl_z_weight=0.0, norm_weight=0.0))
     """Loss weights while finetuning (DEPS: both KL weights 0, no norm penalty)."""
-    optim: OptimConfig = field(default_factory=lambda: OptimConfig(epochs=20, checkpoint_every=5))
-    """Epochs (paper: 20), lr, seed."""
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    """Rollouts after each epoch."""
-    log: LogConfig = field(default_factory=lambda: LogConfig(run_dir="runs/skills/finetune"))
-    """Run directory and logger."""
-    method: str = "skills"
-    """Name of this method in results.csv."""
-
-    def __post_init__(self):
-        if not self.data.tasks:
-            raise ValueError("finetune-skills: set data.tasks=[<held-out task>] (the task to finetune on)")
-        if self.pretrained_epoch < 0:
-            raise ValueError(f"pretrained_epoch must be >= 0, got {self.pretrained_epoch}")
 
 
 def smoke() -> FinetuneSkillsConfig:

@@ -28,7 +28,7 @@ import logging
 import math
 import os
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, ClassVar, Iterable, Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -287,6 +287,36 @@ class EvalConfig:
         if self.every < 0 or self.max_steps < 1:
             raise ValueError(f"eval.every must be >= 0 and eval.max_steps >= 1, got {self.every}, {self.max_steps}")
         self.cameras = list(self.cameras)
+
+
+@dataclass
+class FinetuneRunConfig:
+    """The fields every finetuning recipe shares (finetune-skills, finetune-prise): a pretrained run, the demos of
+    one held-out task, optimisation, closed-loop evaluation, logging and the method's name in results.csv.
+    Subclasses add their ``loss`` and may change the defaults; ``_job`` names the recipe in errors."""
+
+    _job: ClassVar[str] = "finetune"
+
+    pretrained: str = "runs/skills/pretrain"
+    """Pretraining checkpoint file or run directory."""
+    pretrained_epoch: int = 0
+    """Which pretraining checkpoint (the PT of Table 1); 0 = the latest."""
+    data: DataConfig = field(default_factory=lambda: DataConfig(tasks=["robosuite/Lift"], batch_size=2))
+    """Demos of the held-out task (paper: 50 demos, batch 2)."""
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig(epochs=20, checkpoint_every=5))
+    """Epochs (paper: 20), lr, seed."""
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    """Rollouts after each epoch."""
+    log: LogConfig = field(default_factory=lambda: LogConfig(run_dir="runs/skills/finetune"))
+    """Run directory and logger."""
+    method: str = "skills"
+    """Name of this method in results.csv."""
+
+    def __post_init__(self):
+        if not self.data.tasks:
+            raise ValueError(f"{self._job}: set data.tasks=[<held-out task>] (the task to finetune on)")
+        if self.pretrained_epoch < 0:
+            raise ValueError(f"pretrained_epoch must be >= 0, got {self.pretrained_epoch}")
 
 
 def open_demos(cfg: DataConfig, *, tasks: list[str] | None = None):
