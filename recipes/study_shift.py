@@ -87,6 +87,18 @@ class PretrainConfig:
     horizon: int = 5
     #: β-VAE KL weight (Paper B gives none)
     beta: float = 1e-4
+    #: steps between held-out-video loss evaluations and encoder snapshots (None: steps / 10)
+    eval_every: Optional[int] = None
+    #: stop once the held-out loss has not improved by min_delta (relative) for this many evaluations (None: never)
+    patience: Optional[int] = 3
+    #: relative improvement of the held-out loss that counts
+    min_delta: float = 0.01
+    #: share of the videos held out for the validation loss
+    val_fraction: float = 0.1
+    #: snapshots compared by a frozen probe on the target demos (Paper B A.2); 1: the last one
+    num_candidates: int = 4
+    #: steps of each frozen probe (the encoder selection and the probe-MSE table)
+    probe_steps: int = 300
 
     def __post_init__(self):
         bad = [o for o in self.objectives if o not in _OBJECTIVES]
@@ -94,6 +106,9 @@ class PretrainConfig:
             raise ValueError(f"pretrain.objectives {self.objectives!r}: expected a non-empty subset of {list(_OBJECTIVES)}")
         if self.model not in _MODELS:
             raise ValueError(f"pretrain.model must be one of {_MODELS}, got {self.model!r}")
+        if self.num_candidates < 1 or self.probe_steps < 1:
+            raise ValueError(f"pretrain.num_candidates and pretrain.probe_steps must be >= 1, got "
+                             f"{self.num_candidates}, {self.probe_steps}")
         if self.steps < 1 or self.batch_frames < 2 or self.lr <= 0:
             raise ValueError(f"pretrain: need steps >= 1, batch_frames >= 2, lr > 0; got {self.steps}, {self.batch_frames}, {self.lr}")
 
@@ -114,10 +129,11 @@ class BCConfig:
     steps: int = 5000
     #: steps per batch when only the head trains (Paper B: 8 x the episode length)
     batch_size: int = 800
-    #: steps that train the encoder too (LP-FT's finetune phase, finetune; random_cnn runs LP-FT's schedule)
-    finetune_steps: int = 5000
-    #: steps per batch when the encoder trains too (images through the encoder)
-    finetune_batch_size: int = 256
+    #: steps that train the encoder too (LP-FT's finetune phase, finetune; random_cnn runs LP-FT's schedule);
+    #: None: the same as steps. LP-FT needs finetune_steps >= steps (Kumar et al. 2022; Paper B A.1)
+    finetune_steps: Optional[int] = None
+    #: batch when the encoder trains too (None: batch_size; Paper B uses one batch size in both phases)
+    finetune_batch_size: Optional[int] = None
     #: Adam rate for head-only training (frozen, state, LP phase; Paper B: 1e-3)
     lr_probe: float = 1e-3
     #: Adam rate when the encoder trains (finetune, random CNN, FT phase; Paper B: 1e-4)
@@ -138,9 +154,15 @@ class BCConfig:
             raise ValueError(f"bc.demo_counts must be positive ints, got {self.demo_counts!r}")
         if not 1 <= self.keep_seeds <= self.num_seeds:
             raise ValueError(f"bc.keep_seeds must be in [1, num_seeds={self.num_seeds}], got {self.keep_seeds}")
-        if self.steps < 1 or self.finetune_steps < 1 or self.num_checkpoints < 1:
+        ft_steps = self.steps if self.finetune_steps is None else self.finetune_steps
+        if self.steps < 1 or ft_steps < 1 or self.num_checkpoints < 1:
             raise ValueError(f"bc.steps, bc.finetune_steps and bc.num_checkpoints must be >= 1, got "
-                             f"{self.steps}, {self.finetune_steps}, {self.num_checkpoints}")
+                             f"{self.steps}, {ft_steps}, {self.num_checkpoints}")
+        if "lpft" in self.modes and ft_steps < self.steps:
+            raise ValueError(
+                f"bc.finetune_steps={ft_steps} < bc.steps={self.steps}: LP-FT's finetuning phase needs at least the "
+                "probe's step budget (Kumar et al. 2022; Paper B A.1), or it ends where its probe ends. Raise "
+                "bc.finetune_steps (or leave it None: the same as bc.steps)")
 
 
 @dataclass
@@ -199,26 +221,31 @@ def smoke() -> StudyShiftConfig:
         shift="camera", magnitudes=["in-dist", "shift-1"], run_dir="runs/study-shift-smoke", logger="none",
         data=DataConfig(root="runs/data/shift-smoke", num_videos=2, val_demos=1, image_size=32, horizon=12,
                         success_only_demos=False),
-        pretrain=PretrainConfig(objectives=["vae"], model="smoke", steps=2, batch_frames=8),
-        bc=BCConfig(demo_counts=[2], hidden=[32, 32], steps=3, batch_size=16, finetune_steps=2, finetune_batch_size=8,
+        pretrain=PretrainConfig(objectives=["vae"], model="smoke", steps=2, batch_frames=8, probe_steps=2,
+                                num_candidates=2),
+        bc=BCConfig(demo_counts=[2], hidden=[32, 32], steps=3, batch_size=16,
                     num_checkpoints=2, num_seeds=2, keep_seeds=1),
         eval=EvalConfig(episodes=1, max_steps=12),
     )
 
 
 def cpu() -> StudyShiftConfig:
-    """A real but small study on a 2-core CPU: 20 videos, 5 and 25 demos, β-VAE only, 2 seeds (keep 1), 8 rollouts.
+    """One shift in about an hour on a quiet 2-core CPU: 20 videos, 10 demos, β-VAE, 5 seeds (keep 3), 20 rollouts.
 
-    These are the settings of the camera and suboptimal-behaviour runs reported in docs/results-shift.md
-    (about 100 s per cell on this 2-core machine under load).
+    * pretraining: at most 1000 steps of 16 frames, held-out loss every 100 steps, stop when it levels off
+      (patience 3), 4 snapshots compared by a frozen probe;
+    * BC: LP-FT as Kumar et al. define it: 300 probe steps, then 300 steps of everything, batch 32 in both phases;
+      selection over the whole run by held-out action MSE;
+    * 10 demos: at 25 every cell reached the ceiling in the first study (docs/results-shift.md), at 5 most failed.
     """
     return StudyShiftConfig(
         shift="camera", logger="csv", run_dir="runs/study-shift-cpu",
         data=DataConfig(root="runs/data/shift-cpu", num_videos=20, val_demos=5, image_size=64),
-        pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=120, batch_frames=16),
-        bc=BCConfig(demo_counts=[5, 25], hidden=[256] * 4, steps=1500, batch_size=128, finetune_steps=150,
-                    finetune_batch_size=16, num_checkpoints=3, num_seeds=2, keep_seeds=1),
-        eval=EvalConfig(episodes=8),
+        pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=1000, batch_frames=16, eval_every=100,
+                                patience=3, num_candidates=4, probe_steps=300),
+        bc=BCConfig(demo_counts=[10], hidden=[256] * 4, steps=300, batch_size=32, num_checkpoints=3, num_seeds=5,
+                    keep_seeds=3),
+        eval=EvalConfig(episodes=20),
     )
 
 
@@ -259,7 +286,7 @@ def _run(cfg: StudyShiftConfig) -> dict:
 
     from torchrl_skills.envs.shift_datasets import make_collection_env, make_shift_dataset, make_shift_spec, make_target_demos
     from torchrl_skills.modules import FITVID_PRESETS, FitVidEncoder
-    from torchrl_skills.utils import study
+    from torchrl_skills import studies as study
 
     t_start = time.perf_counter()
     seed_everything(cfg.seed)
@@ -303,27 +330,47 @@ def _run(cfg: StudyShiftConfig) -> dict:
     videos = {m: make_shift_dataset(spec, m, cfg.data.root, cfg.data.num_videos, seed=cfg.seed) for m in magnitudes}
     timings["data_s"] = time.perf_counter() - t0
 
-    # ---- pretraining, one encoder per (magnitude, objective)
+    # ---- pretraining, one encoder per (magnitude, objective), until the held-out loss levels off; then the
+    # snapshot with the best frozen probe on the target demos (Paper B A.2), beside the random CNN's probe
     t0 = time.perf_counter()
     model = dict(FITVID_PRESETS[cfg.pretrain.model])
     size = spec.target.image_size
-    encoders, pretrain_info = {}, {}
-    for m in magnitudes:
-        for obj in cfg.pretrain.objectives:
-            enc, info = study.pretrain_encoder(
-                obj, videos[m], run_dir / "encoders" / f"{m}__{obj}.pt".replace("/", "_"), image_size=size,
-                widths=model["widths"], blocks_per_stage=model["blocks_per_stage"], latent_dim=model["latent_dim"],
-                steps=cfg.pretrain.steps, batch_frames=cfg.pretrain.batch_frames, lr=cfg.pretrain.lr,
-                horizon=cfg.pretrain.horizon, beta=cfg.pretrain.beta, seed=cfg.seed, desc=f"pretrain {obj} {m}")
-            encoders[(m, obj)] = enc
-            pretrain_info[f"{m}/{obj}"] = info
-            logger.log_scalar(f"pretrain/{m}/{obj}/final_loss", float(info["final_loss"] or 0.0))
-    timings["pretrain_s"] = time.perf_counter() - t0
+    pc = cfg.pretrain
 
     def random_encoder(seed: int):
         torch.manual_seed(seed)
         return FitVidEncoder(image_size=size, widths=model["widths"], blocks_per_stage=model["blocks_per_stage"],
                              latent_dim=model["latent_dim"])
+
+    probe_train = demo_steps(min(cfg.bc.demo_counts))
+    probe_kw = dict(steps=pc.probe_steps, batch_size=min(64, cfg.bc.batch_size), hidden=tuple(cfg.bc.hidden[:2]),
+                    seed=cfg.seed)
+    random_probe = study.probe_mse(random_encoder(cfg.seed), probe_train, val, **probe_kw)
+    encoders, pretrain_info, encoder_rows = {}, {}, []
+    for m in magnitudes:
+        for obj in cfg.pretrain.objectives:
+            enc, info = study.pretrain_encoder(
+                obj, videos[m], run_dir / "encoders" / f"{m}__{obj}.pt".replace("/", "_"), image_size=size,
+                widths=model["widths"], blocks_per_stage=model["blocks_per_stage"], latent_dim=model["latent_dim"],
+                steps=pc.steps, batch_frames=pc.batch_frames, lr=pc.lr, horizon=pc.horizon, beta=pc.beta,
+                seed=cfg.seed, eval_every=pc.eval_every, patience=pc.patience, min_delta=pc.min_delta,
+                val_fraction=pc.val_fraction, num_candidates=pc.num_candidates, desc=f"pretrain {obj} {m}")
+            sel = study.select_encoder_by_probe(enc, info["candidates"], probe_train, val, **probe_kw)
+            encoders[(m, obj)] = enc
+            curve = info["curve"]
+            row = {"magnitude": m, "objective": obj, "steps": info["steps"], "stopped_early": info["stopped_early"],
+                   "first_val_loss": curve[0][2] if curve else None, "last_val_loss": curve[-1][2] if curve else None,
+                   "selected_step": sel["step"], "probe_mse": sel["probe_mse"], "random_cnn_probe_mse": random_probe,
+                   "probe_mse_by_step": sel["probe_mse_by_step"], "figure": info["figure"]}
+            encoder_rows.append(row)
+            pretrain_info[f"{m}/{obj}"] = {k: v for k, v in info.items() if k != "candidates"} | {"selection": sel}
+            logger.log_scalar(f"pretrain/{m}/{obj}/final_loss", float(info["final_loss"] or 0.0))
+            logger.log_scalar(f"pretrain/{m}/{obj}/probe_mse", float(sel["probe_mse"]))
+            log.info("encoder %s/%s: %d steps%s, snapshot %d selected, probe MSE %.4f (random CNN %.4f)", m, obj,
+                     info["steps"], " (levelled off)" if info["stopped_early"] else "", sel["step"], sel["probe_mse"],
+                     random_probe)
+    study.write_csv(encoder_rows, run_dir / "encoders.csv")
+    timings["pretrain_s"] = time.perf_counter() - t0
 
     # ---- cells
     cells = [study.Cell(study.REFERENCE_MAGNITUDE, ref, "scratch", int(n)) for ref in cfg.bc.references for n in cfg.bc.demo_counts]
@@ -354,7 +401,8 @@ def _run(cfg: StudyShiftConfig) -> dict:
     for rec in records:
         rec["shift"] = cfg.shift
     columns = ["shift", "magnitude", "objective", "mode", "num_demos", "success_mean", "success_se", "kept_successes",
-               "kept_seeds", "kept_val_mse", "val_mse", "best_steps", "num_train_steps", "train_s", "eval_s", "wall_s"]
+               "kept_seeds", "kept_val_mse", "val_mse", "best_steps", "best_phases", "kept_best_phases",
+               "probe_val_mse", "num_train_steps", "train_s", "eval_s", "wall_s"]
     results_csv = study.write_csv(records, run_dir / "results.csv", columns)
     summary = study.aggregate_results(records)
     order = {m: i for i, m in enumerate([study.REFERENCE_MAGNITUDE] + magnitudes)}
@@ -377,4 +425,6 @@ def _run(cfg: StudyShiftConfig) -> dict:
         "timings": timings,
         "mean_cell_wall_s": sum(cell_walls) / len(cell_walls) if cell_walls else 0.0,
         "pretrain": pretrain_info,
+        "encoders": encoder_rows,
+        "encoders_csv": str(run_dir / "encoders.csv"),
     }

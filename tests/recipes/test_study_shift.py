@@ -8,7 +8,7 @@ import pytest
 
 from torchrl_skills.recipes import study_shift
 from torchrl_skills.recipes.cli import main as cli_main
-from torchrl_skills.utils import study
+from torchrl_skills import studies as study
 
 
 def _smoke(tmp_path):
@@ -56,6 +56,15 @@ def test_smoke_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
     # the kept seeds are the lowest held-out MSEs
     rec = json.loads(next(cells_dir.glob("in-dist__vae__lpft__n2.json")).read_text())
     assert rec["kept_val_mse"] == sorted(rec["val_mse"])[: cfg.bc.keep_seeds]
+    assert set(rec["best_phases"]) <= {"head", "finetune"} and len(rec["val_curves"]) == cfg.bc.num_seeds
+    # the encoders' table: probe-selected snapshot and the random CNN's probe beside it
+    with open(out["encoders_csv"]) as f:
+        enc_rows = list(csv.DictReader(f))
+    assert {r["magnitude"] for r in enc_rows} == {"in-dist", "shift-1"}
+    for r in enc_rows:
+        assert float(r["probe_mse"]) > 0 and float(r["random_cnn_probe_mse"]) > 0
+        assert int(r["selected_step"]) in (1, 2)
+    assert (tmp_path / "runs" / "camera" / "encoders" / "in-dist__vae_curve.png").is_file()
 
     # a finished sweep does nothing again; encoders and datasets are reused
     out = study_shift.main(cfg)
@@ -81,6 +90,9 @@ def test_config_validation():
         study_shift.PretrainConfig(objectives=["simclr"])
     with pytest.raises(ValueError, match="modes"):
         study_shift.BCConfig(modes=["adapter"])
+    with pytest.raises(ValueError, match="at least the probe's step budget"):
+        study_shift.BCConfig(steps=1500, finetune_steps=150)
+    assert study_shift.BCConfig(modes=["frozen"], steps=1500, finetune_steps=150).finetune_steps == 150
     for name, preset in study_shift.PRESETS.items():
         assert isinstance(preset(), study_shift.StudyShiftConfig), name
 
