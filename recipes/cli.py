@@ -12,7 +12,7 @@ import json
 import logging
 import sys
 
-from torchrl_skills.utils.config import apply_overrides, config_to_dict
+from torchrl_skills.utils.config import apply_overrides, config_to_dict, describe_config, json_safe
 
 #: job name -> module under torchrl_skills.recipes
 JOBS = {
@@ -62,14 +62,54 @@ def make_config(job: str, preset: str = "cpu", overrides=()):
     return apply_overrides(module.PRESETS[preset](), list(overrides))
 
 
+def job_help(job: str, preset: str = "cpu") -> str:
+    """What ``torchrl-skills <job> --help`` prints: the job, its presets, and every config field with its meaning
+    and its value in ``preset`` (from the fields' ``#:`` comments)."""
+    module = load_job(job)
+    doc = (module.__doc__ or "").strip()
+    lines = [f"usage: torchrl-skills {job} [--preset {'|'.join(module.PRESETS)}] [--show] [-v] [key=value ...]", "",
+             doc.split("\n\n")[0], "", "presets:"]
+    for name, factory in module.PRESETS.items():
+        first = (factory.__doc__ or "").strip().split("\n")[0]
+        lines.append(f"  {name:8s} {first}")
+    if preset not in module.PRESETS:
+        preset = next(iter(module.PRESETS))
+    lines += ["", f"config fields (values of --preset {preset}; override with key=value, lists as key=[a,b]):"]
+    rows = describe_config(module.PRESETS[preset]())
+    width = min(40, max(len(r[0]) for r in rows))
+    for name, value, field_doc in rows:
+        if value == "":  # a section
+            lines.append(f"  {name}:" + (f"  ({field_doc})" if field_doc else ""))
+            continue
+        lines.append(f"    {name:{width}s} = {value}" + (f"\n    {'':{width}s}   {field_doc}" if field_doc else ""))
+    example = next((r for r in rows if r[1] and isinstance(json.loads(r[1]), (int, float, str))
+                    and not isinstance(json.loads(r[1]), bool)), None)
+    if example:
+        lines += ["", f"example: torchrl-skills {job} --preset {preset} {example[0]}={json.loads(example[1])!s}"]
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="torchrl-skills", description=__doc__.split("\n")[0])
-    parser.add_argument("job", help="job to run, or 'list'")
+    parser = argparse.ArgumentParser(prog="torchrl-skills", description=__doc__.split("\n")[0], add_help=False)
+    parser.add_argument("job", nargs="?", help="job to run, or 'list'")
+    parser.add_argument("-h", "--help", action="store_true", help="this help, or a job's fields with `<job> --help`")
     parser.add_argument("--preset", default="cpu", help="smoke | cpu | paper (default: cpu)")
     parser.add_argument("--show", action="store_true", help="print the resolved config and exit")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. train.epochs=3")
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. seed=1 (see <job> --help)")
     args = parser.parse_intermixed_args(argv)
+    if args.help or args.job is None:
+        if args.job in (None, "list"):
+            parser.print_help()
+            print("\njobs (torchrl-skills <job> --help lists a job's fields):")
+            for name in available_jobs():
+                print(f"  {name:18s} {(load_job(name).__doc__ or '').strip().splitlines()[0]}")
+            return 0
+        try:
+            print(job_help(args.job, args.preset))
+        except ValueError as err:
+            parser.error(str(err))
+        return 0
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.job == "list":
         for name in available_jobs():
@@ -93,7 +133,7 @@ def main(argv=None) -> int:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"torchrl-skills {args.job}: error: {msg} (rerun with -v for the traceback)", file=sys.stderr)
         return 2
-    print(json.dumps(metrics, indent=2, default=str))
+    print(json.dumps(json_safe(metrics), indent=2, default=str, allow_nan=False))
     return 0
 
 

@@ -29,3 +29,37 @@ def test_bad_input_in_a_job_is_one_clear_line(capsys, tmp_path):
     err = capsys.readouterr().err
     assert rc == 2
     assert "unknown task 'robosuite/Nope'" in err and "robosuite/Lift" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("job", sorted(cli.JOBS))
+def test_every_job_help_lists_its_documented_fields(job, capsys):
+    from torchrl_skills.utils.config import describe_config
+
+    assert cli.main([job, "--help"]) == 0
+    out = capsys.readouterr().out
+    module = cli.load_job(job)
+    assert f"torchrl-skills {job}" in out and all(f"  {p} " in out for p in module.PRESETS)
+    rows = describe_config(module.PRESETS["cpu" if "cpu" in module.PRESETS else next(iter(module.PRESETS))]())
+    for name, _, doc in rows:
+        assert doc, f"{job}: config field {name} has no documentation"
+        assert name in out and doc in out
+    example = out.strip().splitlines()[-1]  # the printed example override must parse
+    assert example.startswith(f"example: torchrl-skills {job}")
+    cli.make_config(job, example.split("--preset ")[1].split()[0], example.split()[-1:])
+
+
+def test_top_level_help_lists_jobs(capsys):
+    assert cli.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "study-shift" in out and "--help lists a job's fields" in out
+
+
+def test_summary_json_is_valid_with_nan(capsys, monkeypatch):
+    import json
+    import math
+
+    module = cli.load_job("env-tour")
+    monkeypatch.setattr(module, "main", lambda cfg: {"loss": math.nan, "nested": [1.0, math.inf], "ok": 2})
+    assert cli.main(["env-tour", "--preset", "smoke"]) == 0
+    out = json.loads(capsys.readouterr().out)  # strict JSON: NaN would not parse in other tools
+    assert out == {"loss": None, "nested": [1.0, None], "ok": 2}

@@ -59,3 +59,16 @@ def test_save_config_is_json_and_atomic(tmp_path):
     assert path.read_text().startswith("{")
     assert not list(path.parent.glob("*.tmp"))
     assert config_to_dict(Cfg())["train"]["epochs"] == 1
+
+
+def test_nested_lists_parse_as_nested_tuples_not_characters():
+    """The documented override ``model.image_keys=[[observation,image]]`` (issue 15: it became single characters)."""
+    from torchrl_skills.recipes.cli import make_config
+    from torchrl_skills.utils.config import parse_value
+
+    cfg = make_config("pretrain-skills", "cpu", ["model.image_keys=[[observation,image],[observation,wrist_image]]"])
+    assert cfg.model.image_keys == (("observation", "image"), ("observation", "wrist_image"))
+    assert parse_value("[1, [2, 3], x]", tuple) == (1, (2, 3), "x")
+    assert parse_value("[]", tuple) == ()
+    with pytest.raises(ValueError, match="unbalanced"):
+        parse_value("[[a,b]", tuple)

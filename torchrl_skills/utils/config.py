@@ -28,7 +28,7 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence
 
-__all__ = ["apply_overrides", "config_to_dict", "save_config", "parse_value"]
+__all__ = ["apply_overrides", "config_to_dict", "save_config", "parse_value", "field_docs", "describe_config", "json_safe"]
 
 
 def parse_value(text: str, typ: Any) -> Any:
@@ -40,14 +40,23 @@ def parse_value(text: str, typ: Any) -> Any:
             return None
         inner = [a for a in args if a is not type(None)]
         return parse_value(text, inner[0])
-    if origin in (list, tuple, Sequence):
+    if origin in (list, tuple, Sequence) or typ in (list, tuple):
         body = text.strip()
         if body.startswith(("[", "(")):
+            if not body.endswith(("]", ")")):
+                raise ValueError(f"unbalanced brackets in {text!r}")
             body = body[1:-1]
-        items = [s.strip() for s in body.split(",") if s.strip()]
-        elem = args[0] if args else str
-        values = [parse_value(s, elem) for s in items]
-        return tuple(values) if origin is tuple else values
+        items = _split_top_level(body)
+        if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+            elem = args[0]
+        elif origin is tuple and args:
+            if len(items) != len(args):
+                raise ValueError(f"expected {len(args)} items for {typ}, got {len(items)} in {text!r}")
+            return tuple(parse_value(s, a) for s, a in zip(items, args))
+        else:
+            elem = args[0] if args else None
+        values = [parse_value(s, elem) if elem is not None else _parse_untyped(s) for s in items]
+        return tuple(values) if (origin is tuple or typ is tuple) else values
     if typ is bool:
         low = text.lower()
         if low in ("1", "true", "yes", "on"):
@@ -65,6 +74,39 @@ def parse_value(text: str, typ: Any) -> Any:
         return ast.literal_eval(text)
     except (ValueError, SyntaxError):
         return text
+
+
+def _split_top_level(body: str) -> list[str]:
+    """``"a, [b, c], d"`` -> ``["a", "[b, c]", "d"]``: split on the commas outside brackets."""
+    items, depth, cur = [], 0, []
+    for ch in body:
+        if ch in "[(":
+            depth += 1
+        elif ch in "])":
+            depth -= 1
+            if depth < 0:
+                raise ValueError(f"unbalanced brackets in {body!r}")
+        if ch == "," and depth == 0:
+            items.append("".join(cur).strip())
+            cur = []
+        else:
+            cur.append(ch)
+    if depth:
+        raise ValueError(f"unbalanced brackets in {body!r}")
+    items.append("".join(cur).strip())
+    return [s for s in items if s]
+
+
+def _parse_untyped(text: str) -> Any:
+    """An element of an unannotated list / tuple: a nested bracket is a tuple, a number a number, else a string."""
+    s = text.strip()
+    if s.startswith(("[", "(")):
+        return tuple(_parse_untyped(x) for x in _split_top_level(s[1:-1]))
+    try:
+        value = ast.literal_eval(s)
+    except (ValueError, SyntaxError):
+        return s
+    return value if isinstance(value, (int, float, str, bool)) else s
 
 
 def _resolve_type(node: Any, name: str) -> Any:
@@ -88,7 +130,7 @@ def apply_overrides(cfg: Any, overrides: Sequence[str]) -> Any:
     """
     for item in overrides:
         if "=" not in item:
-            raise ValueError(f"override {item!r} is not of the form key=value (e.g. train.epochs=3)")
+            raise ValueError(f"override {item!r} is not of the form key=value (e.g. seed=1; `torchrl-skills <job> --help` lists the keys)")
         path, text = item.split("=", 1)
         parts = path.strip().split(".")
         node = cfg
@@ -138,3 +180,75 @@ def save_config(cfg: Any, path: str | os.PathLike) -> Path:
     tmp.write_text(json.dumps(config_to_dict(cfg), indent=2, sort_keys=True))
     os.replace(tmp, path)
     return path
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The documentation of each field of dataclass ``cls`` (and of its bases), by field name.
+
+    Both conventions of this code base are read: ``#:`` comments above a field, and an attribute docstring (a string
+    literal right below it).
+
+    Examples:
+        >>> from torchrl_skills.recipes.study_shift import EvalConfig   # ``#:`` comments
+        >>> field_docs(EvalConfig)["episodes"]
+        'rollouts per kept seed (Paper B: 50)'
+        >>> from torchrl_skills.modules.skill_config import SkillModelConfig   # attribute docstrings
+        >>> field_docs(SkillModelConfig)["num_skills"]
+        'K, number of discrete skills (paper/DEPS: 10).'
+    """
+    import inspect
+    import textwrap
+
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            source = textwrap.dedent(inspect.getsource(klass))
+        except (OSError, TypeError):
+            continue
+        lines = source.splitlines()
+        body = ast.parse(source).body[0].body
+        for i, node in enumerate(body):
+            if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+                continue
+            name = node.target.id
+            nxt = body[i + 1] if i + 1 < len(body) else None
+            if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
+                docs[name] = " ".join(nxt.value.value.split())
+                continue
+            comments, j = [], node.lineno - 2
+            while j >= 0 and lines[j].strip().startswith("#:"):
+                comments.insert(0, lines[j].strip()[2:].strip())
+                j -= 1
+            if comments:
+                docs[name] = " ".join(comments)
+    return docs
+
+
+def describe_config(cfg: Any, prefix: str = "") -> list[tuple[str, str, str]]:
+    """``(dotted.name, value, doc)`` of every leaf field of a (nested) dataclass config, in declaration order."""
+    rows = []
+    docs = field_docs(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            rows.append((name, "", docs.get(f.name, "")))
+            rows.extend(describe_config(value, prefix=name + "."))
+        else:
+            rows.append((name, json.dumps(value, default=str), docs.get(f.name, "")))
+    return rows
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every NaN / inf float replaced by ``None``, so that ``json.dumps`` writes valid JSON."""
+    import math
+
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
