@@ -85,6 +85,8 @@ def setup_gl_backend() -> str:
             log.warning("MUJOCO_GL set to 'egl' after robosuite was imported; set it before importing robosuite.")
         os.environ["MUJOCO_GL"] = "egl"
     backend = os.environ.get("MUJOCO_GL", "").lower().strip()
+    # PyOpenGL announces "No OpenGL_accelerate module loaded" at INFO on every process start
+    logging.getLogger("OpenGL.acceleratesupport").setLevel(logging.WARNING)
     if backend in ("egl", "osmesa") and "PYOPENGL_PLATFORM" not in os.environ:
         os.environ["PYOPENGL_PLATFORM"] = backend
     return backend

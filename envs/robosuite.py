@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import os
 import re
 from typing import Any, Mapping, Sequence
 
@@ -117,10 +118,40 @@ DEFAULT_STATE_KEYS = ("robot0_joint_pos", "robot0_gripper_qpos")
 DEFAULT_CAMERAS = ("agentview", "robot0_eye_in_hand")
 
 
+class _OncePerProcess(logging.Filter):
+    """Lets each distinct robosuite warning through once, and drops its per-build INFO chatter."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen: set = set()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.WARNING:
+            return False
+        msg = record.getMessage()
+        if msg in self.seen:
+            return False
+        self.seen.add(msg)
+        return True
+
+
+def quiet_robosuite_logs() -> None:
+    """robosuite logs "Loading controller configuration" on every env build and its warnings twice (its own
+    handler, then the root's). Keep each warning once per process and drop the INFO lines; set
+    ``TORCHRL_SKILLS_ROBOSUITE_LOGS=all`` to see robosuite's logs unchanged. Idempotent."""
+    if os.environ.get("TORCHRL_SKILLS_ROBOSUITE_LOGS", "").lower() == "all":
+        return
+    logger = logging.getLogger("robosuite_logs")
+    if not any(isinstance(f, _OncePerProcess) for f in logger.filters):
+        logger.addFilter(_OncePerProcess())
+    logger.propagate = False  # its own console handler prints it; the root handler would print it again
+
+
 def _import_robosuite():
     if not _has_robosuite:
         raise ImportError("robosuite is not installed: pip install robosuite==1.5.2 'mujoco>=3.3,<3.4'")
     _gl.setup_gl_backend()
+    quiet_robosuite_logs()
     import robosuite
 
     return robosuite

@@ -454,3 +454,29 @@ def test_variation_env_specs():
         assert env.horizon == 130 and env.language_instruction == "lift the red cube high above the table"
     finally:
         env.close()
+
+
+def test_robosuite_logs_each_warning_once_and_no_build_chatter():
+    import logging
+
+    from torchrl_skills.envs.robosuite import quiet_robosuite_logs
+
+    quiet_robosuite_logs()
+    quiet_robosuite_logs()  # idempotent: one filter
+    logger = logging.getLogger("robosuite_logs")
+    seen = []
+
+    class Grab(logging.Handler):
+        def emit(self, record):
+            seen.append((record.levelno, record.getMessage()))
+
+    h = Grab()
+    logger.addHandler(h)
+    try:
+        for _ in range(3):
+            logger.info("Loading controller configuration from: default_panda.json")
+            logger.warning("a test warning seen once")
+    finally:
+        logger.removeHandler(h)
+    assert seen == [(logging.WARNING, "a test warning seen once")]
+    assert not logger.propagate, "the root handler would print robosuite's lines a second time"
