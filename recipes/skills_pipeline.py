@@ -375,6 +375,8 @@ def main(cfg: SkillsPipelineConfig) -> dict:
         collected = collect_demos(cfg.collect, demos)
         collected["collected"] = True
     timings["collect_s"] = round(time.time() - t0, 1)
+    spent = _SpentTime(run / "timings.json")
+    spent.add("collect_s", timings["collect_s"])
     from torchrl_skills.data import DemoDataset
 
     ds_all = DemoDataset.open(demos)
@@ -417,6 +419,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
             )
             pre.setdefault("prise", {})[seed] = pretrain_prise.main(pp)
     timings["pretrain_s"] = round(time.time() - t0, 1)
+    spent.add("pretrain_s", timings["pretrain_s"])
 
     # --- finetuning + evaluation, one cell per (seed, task, method, PT); a finished cell is reused
     table = ResultsTable()
@@ -439,6 +442,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
                 missing.append(f"{label}/{_short(task)}/seed{seed}")
             continue
         logcfg = LogConfig(run_dir=str(cell_dir), backend=cfg.log_backend)
+        t_cell = time.time()
         ft_data = data([task], cfg.finetune_batch_size, cfg.collect.heldout_demos)
         if method == "skills":
             fc = finetune_skills.FinetuneSkillsConfig(
@@ -461,6 +465,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
             )
             out = train_bc.main(tc)
         finetune_out[(seed, task, method, pt)] = out
+        spent.add("finetune_eval_s", time.time() - t_cell)
         cell = ResultsTable.from_csv(out["results_csv"])
         table.extend(cell)
         last = max(cell.records, key=lambda r: r.epoch) if len(cell) else None
@@ -484,7 +489,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     rollout_segments = {f"{_short(k[1])}/{k[3]}/{k[0]}": o.get("rollout_segments", {})
                         for k, o in finetune_out.items() if k[2] == "skills"}
     timings["total_s"] = round(time.time() - start, 1)
-    text = _results_markdown(cfg, table, summary, paired, seg, timings, collected)
+    text = _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent.totals())
     if missing:
         text += f"\n**Partial**: {len(missing)} of {len(cells)} cells have not finished: {', '.join(missing)}.\n"
     tmp = run / "results.md.tmp"
@@ -586,7 +591,31 @@ def _format_table(table, summary: dict, paired: dict) -> str:
     return text
 
 
-def _results_markdown(cfg, table, summary, paired, seg, timings, collected) -> str:
+class _SpentTime:
+    """Compute time per stage summed over every invocation on a run directory (``timings.json``, written
+    atomically after each piece of work), so a rerun that reuses finished cells does not report ~0 s."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        try:
+            self.data = json.loads(path.read_text()) if path.is_file() else {}
+        except json.JSONDecodeError:
+            log.warning("%s is not valid JSON; starting the time tally again", path)
+            self.data = {}
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.data[stage] = round(self.data.get(stage, 0.0) + float(seconds), 1)
+        self.data["invocations"] = self.data.get("invocations", 0) + (stage == "collect_s")
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(self.data))
+        os.replace(tmp, self.path)
+
+    def totals(self) -> dict:
+        return dict(self.data)
+
+
+def _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent=None) -> str:
     held = ", ".join(_short(t) for t in cfg.collect.heldout_tasks)
     lines = [
         "# skills-pipeline results", "",
@@ -617,5 +646,9 @@ def _results_markdown(cfg, table, summary, paired, seg, timings, collected) -> s
     lines += [f"Demos: `{collected.get('root')}`, content hash `{collected.get('content_hash')}` (BLAKE2b of every "
               f"stored leaf; equal hashes = bit-identical demos); "
               + ", ".join(f"{k} {v}" for k, v in sorted(versions.items())), "",
-              f"Timings (s): {json.dumps(timings)}", ""]
+              f"Timings of this invocation (s): {json.dumps(timings)}", ""]
+    if spent:
+        lines += [f"Compute spent on this run directory, summed over {spent.get('invocations', 1)} invocation(s), "
+                  f"parallel ones included (s): " + json.dumps({k: v for k, v in spent.items() if k != "invocations"}),
+                  ""]
     return "\n".join(lines)

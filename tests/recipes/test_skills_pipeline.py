@@ -41,9 +41,16 @@ def test_pipeline_on_existing_demos(tmp_path):
     assert name == "skills vs bc" and p["n_pairs"] == 2 and 0.0 <= p["p_permutation"] <= 1.0
     # only one pretraining run per method (pretrain_per_seed=False)
     assert [p.name for p in (tmp_path / "pipe" / "pretrain-skills").iterdir()] == ["seed95"]
-    # a rerun reuses every finished cell (same table)
+    # a rerun reuses every finished cell (same table), and its compute tally only grows (issue 15: ~0 s before)
+    import json
+
+    first = json.loads((tmp_path / "pipe" / "timings.json").read_text())
+    assert first["invocations"] == 1 and first["finetune_eval_s"] > 0 and first["pretrain_s"] > 0
     again = S.main(cfg)
     assert again["table"] == out["table"]
+    second = json.loads((tmp_path / "pipe" / "timings.json").read_text())
+    assert second["invocations"] == 2 and second["pretrain_s"] >= first["pretrain_s"]
+    assert f"summed over 2 invocation(s)" in (tmp_path / "pipe" / "results.md").read_text()
     # report_only: the table of the finished cells, the unfinished ones listed, nothing trained
     (tmp_path / "pipe" / "finetune" / "bc" / "Lift" / "pt1" / "seed96" / "results.csv").unlink()
     cfg.report_only = True
