@@ -197,3 +197,19 @@ def test_bad_episodes_are_rejected(tmp_path):
     assert ds.num_episodes == 2 and [t["name"] for t in ds.tasks.values()] == ["default", "new"]
     with pytest.raises(FileNotFoundError, match="no demo dataset"):
         DemoDataset.open(tmp_path / "nothing")
+
+
+def test_an_episode_of_one_dataset_can_be_written_to_another(tmp_path):
+    """issue 15: ``DemoWriter.add_episode(ds.episode(0))`` failed with "tensor already has a file associated"."""
+    from torchrl_skills.data import DemoDataset, DemoWriter
+    from torchrl_skills.testing import make_dataset
+
+    src = make_dataset(tmp_path / "a", 2, lengths=[5, 6], image_size=8, state_dim=3, object_dim=2, action_dim=2)
+    w = DemoWriter(tmp_path / "b")
+    w.add_episode(src.episode(src.episode_ids[1]), task="copied")
+    w.close()
+    out = DemoDataset.open(tmp_path / "b")
+    assert out.episode_lengths == [6]
+    copied, orig = out.episode(out.episode_ids[0]), src.episode(src.episode_ids[1])
+    assert torch.equal(copied["action"], orig["action"])
+    assert src.episode_lengths == [5, 6], "the source dataset is left as it was"

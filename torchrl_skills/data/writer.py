@@ -377,7 +377,8 @@ class DemoWriter:
         final = self._chunk_dir(episode)
         tmp = final.with_name(f".tmp-{final.name}")
         shutil.rmtree(tmp, ignore_errors=True)
-        td.memmap(tmp)
+        # copy_existing: an episode read from another dataset (DemoDataset.episode) is memmap-backed already
+        td.memmap(tmp, copy_existing=True)
         os.replace(tmp, final)
         success = None
         for key in ((keys.NEXT, keys.SUCCESS), keys.SUCCESS):
