@@ -21,6 +21,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.transforms import Transform
 
 __all__ = ["orbit_camera", "camera_target", "CameraOrbit", "ColorRandomizer", "ActionNoise", "NoisyPolicy"]
@@ -356,12 +357,14 @@ def _as_sigma(sigma, dim: int, dtype=torch.float32) -> torch.Tensor:
     return s
 
 
-class NoisyPolicy:
+class NoisyPolicy(TensorDictModuleBase):
     """Wrap a policy so that its actions get N(0, sigma^2) noise, then are clipped to [low, high].
 
     The returned tensordict holds the *noisy* action (the one executed), as suboptimal demos need.
-    Works with a TensorDict policy (``policy(td) -> td`` writing ``action_key``) or an array policy
-    (``policy(obs) -> np.ndarray``). Noise comes from a private generator seeded with ``seed``.
+    Works with a TensorDict policy (``policy(td) -> td`` writing ``action_key``, e.g. a scripted expert: the
+    wrapper is then a TensorDict module with the policy's keys, so ``env.rollout(n, NoisyPolicy(expert, 0.1))``
+    and torchrl collectors drive it) or an array policy (``policy(obs) -> np.ndarray``). Noise comes from a private
+    generator seeded with ``seed``; :meth:`reset` restarts the wrapped policy and the noise stream together.
 
     Args:
         policy: the clean policy.
@@ -383,24 +386,35 @@ class NoisyPolicy:
     """
 
     def __init__(self, policy: Callable, sigma, *, low: float = -1.0, high: float = 1.0, seed: int = 0, action_key="action"):
+        super().__init__()
         if low >= high:
             raise ValueError(f"NoisyPolicy: low ({low}) must be < high ({high})")
         self.policy = policy
         self.sigma = sigma
         self.low, self.high = float(low), float(high)
         self.action_key = action_key
+        self.in_keys = list(getattr(policy, "in_keys", []) or [])
+        out = list(getattr(policy, "out_keys", []) or [])
+        self.out_keys = out if action_key in out else out + [action_key]
         self.seed(seed)
 
     def seed(self, seed: int) -> None:
         """Restart the noise stream."""
         self.generator = torch.Generator().manual_seed(int(seed))
 
+    def reset(self, seed: int | None = None) -> None:
+        """Restart the wrapped policy (if it has ``reset``) and, with a ``seed``, the noise stream."""
+        if hasattr(self.policy, "reset"):
+            self.policy.reset(seed) if seed is not None else self.policy.reset()
+        if seed is not None:
+            self.seed(seed)
+
     def noise(self, shape, dtype=torch.float32) -> torch.Tensor:
         """One draw of the noise for an action of ``shape``."""
         sigma = _as_sigma(self.sigma, shape[-1])
         return torch.randn(shape, generator=self.generator, dtype=torch.float32).mul_(sigma).to(dtype)
 
-    def __call__(self, obs, *args, **kwargs):
+    def forward(self, obs, *args, **kwargs):
         from tensordict import TensorDictBase
 
         out = self.policy(obs, *args, **kwargs)

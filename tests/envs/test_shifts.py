@@ -166,3 +166,31 @@ def test_noisy_policy_records_noisy_action():
     assert torch.equal(noisy(TensorDict({}, [4000]))["action"], a)
     array = NoisyPolicy(lambda obs: np.zeros(7), sigma=0.2, seed=0)(None)
     assert array.shape == (7,) and np.abs(array).max() <= 1
+
+
+def test_noisy_expert_drives_env_rollout():
+    """issue 15: ``env.rollout(n, NoisyPolicy(make_expert(env), σ))`` failed inside torchrl's policy wrapper."""
+    from torchrl_skills.envs import make_env
+    from torchrl_skills.envs.experts import make_expert
+
+    env = make_env("robosuite/Lift", cameras=())
+    try:
+        clean_expert = make_expert(env)
+        noisy = NoisyPolicy(make_expert(env), sigma=0.3, seed=0)
+        assert noisy.out_keys[-1] == "action"
+        env.set_seed(5)
+        noisy.reset(5)
+        td = env.rollout(15, noisy, break_when_any_done=False)
+        assert td["action"].shape == (15, 7) and bool((td["action"].abs() <= 1).all())
+        env.set_seed(5)
+        clean_expert.reset(5)
+        clean = env.rollout(15, clean_expert, break_when_any_done=False)
+        # same first observation, but the executed actions carry the noise
+        assert torch.equal(td[0]["observation", "state"], clean[0]["observation", "state"])
+        assert not torch.allclose(td["action"], clean["action"])
+        env.set_seed(5)
+        noisy.reset(5)
+        again = env.rollout(15, noisy, break_when_any_done=False)
+        assert torch.equal(again["action"], td["action"]), "reset(seed) restarts the expert and the noise together"
+    finally:
+        env.close()
