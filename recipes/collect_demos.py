@@ -99,9 +99,10 @@ def smoke() -> CollectDemosConfig:
 
 
 def cpu() -> CollectDemosConfig:
-    """Minutes on a 2-core CPU: 4 robosuite tasks x 10 demos, two 64x64 cameras (what pretrain-skills --preset cpu reads)."""
+    """Minutes on a 2-core CPU: 4 robosuite tasks x 10 demos, two 64x64 cameras: the dataset that the cpu presets of
+    pretrain-skills, finetune-skills, train-bc, pretrain-prise and finetune-prise read (runs/skills/demos)."""
     return CollectDemosConfig(
-        tasks=["robosuite/Lift", "robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceBread"],
+        tasks=["robosuite/Lift", "robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk"],
         episodes_per_task=10, image_size=64, out_dir="runs/skills/demos",
     )
 

@@ -74,9 +74,9 @@ class FinetunePriseConfig(FinetuneRunConfig):
 def smoke() -> FinetunePriseConfig:
     """Seconds: 2 epochs, 2 short rollouts in a state-only Lift."""
     return FinetunePriseConfig(
-        pretrained="runs/smoke/pretrain-prise", data=DataConfig(root="runs/smoke/demos", tasks=["task_3"], batch_size=2),
+        pretrained="runs/smoke/pretrain-prise", data=DataConfig(root="runs/smoke/demos", tasks=["robosuite/Lift"], batch_size=2),
         optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1),
-        eval=EvalConfig(task="robosuite/Lift", dataset_task="task_3", num_rollouts=2, max_steps=10, cameras=[],
+        eval=EvalConfig(task="robosuite/Lift", dataset_task="robosuite/Lift", num_rollouts=2, max_steps=10, cameras=[],
                         object_state_dim=23, every=2),
         log=LogConfig(run_dir="runs/smoke/finetune-prise", backend="none"),
     )
@@ -87,7 +87,7 @@ def cpu() -> FinetunePriseConfig:
     batch 2 at lr 1e-3, 6 rollouts of <= 100 steps every 50 epochs."""
     return FinetunePriseConfig(
         pretrained="runs/prise/pretrain",
-        data=DataConfig(root="runs/skills-pipeline/demos", tasks=["robosuite/Lift"], batch_size=2),
+        data=DataConfig(root="runs/skills/demos", tasks=["robosuite/Lift"], batch_size=2),
         optim=OptimConfig(epochs=100, lr=1e-3, checkpoint_every=50, grad_clip=1.0, num_threads=1),
         eval=EvalConfig(task="robosuite/Lift", num_rollouts=6, max_steps=100, cameras=[], object_state_dim=23, every=50),
         log=LogConfig(run_dir="runs/prise/finetune"),

@@ -47,9 +47,9 @@ class FinetuneSkillsConfig(FinetuneRunConfig):
 def smoke() -> FinetuneSkillsConfig:
     """Seconds: 2 epochs, 2 short rollouts in a state-only Lift."""
     return FinetuneSkillsConfig(
-        pretrained="runs/smoke/pretrain-skills", data=DataConfig(root="runs/smoke/demos", tasks=["task_3"], batch_size=2),
+        pretrained="runs/smoke/pretrain-skills", data=DataConfig(root="runs/smoke/demos", tasks=["robosuite/Lift"], batch_size=2),
         optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1),
-        eval=EvalConfig(task="robosuite/Lift", dataset_task="task_3", num_rollouts=2, max_steps=10, cameras=[],
+        eval=EvalConfig(task="robosuite/Lift", dataset_task="robosuite/Lift", num_rollouts=2, max_steps=10, cameras=[],
                         object_state_dim=23, every=2),
         log=LogConfig(run_dir="runs/smoke/finetune-skills", backend="none"),
     )
@@ -60,7 +60,7 @@ def cpu() -> FinetuneSkillsConfig:
     batch 2 at lr 3e-3, 6 rollouts of <= 100 steps every 50 epochs."""
     return FinetuneSkillsConfig(
         pretrained="runs/skills/pretrain",
-        data=DataConfig(root="runs/skills-pipeline/demos", tasks=["robosuite/Lift"], batch_size=2),
+        data=DataConfig(root="runs/skills/demos", tasks=["robosuite/Lift"], batch_size=2),
         optim=OptimConfig(epochs=150, lr=3e-3, checkpoint_every=50, grad_clip=1.0, num_threads=1),
         eval=EvalConfig(task="robosuite/Lift", num_rollouts=6, max_steps=100, cameras=[], object_state_dim=23, every=50),
         log=LogConfig(run_dir="runs/skills/finetune"),

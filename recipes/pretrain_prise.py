@@ -1,6 +1,6 @@
 """Pretrain PRISE (stages I and II) on multi-task demos: VQ action codes, then a BPE vocabulary over them.
 
-``torchrl-skills pretrain-prise --preset cpu data.root=runs/skills-pipeline/demos``
+``torchrl-skills pretrain-prise --preset cpu`` (reads ``runs/skills/demos``, written by ``collect-demos --preset cpu``)
 
 Stage I trains :class:`~torchrl_skills.objectives.prise.PriseLoss` (VQ + decoder NLL + BYOL-style latent dynamics)
 on whole padded episodes and writes ``<log.run_dir>/checkpoints/ckpt_<epoch>.pt`` every
@@ -125,7 +125,7 @@ def cpu() -> PretrainPriseConfig:
 
     The decoder NLL weighs 1 (not PRISE's 0.01) so that the decoder fits in 30 small epochs."""
     return PretrainPriseConfig(
-        data=DataConfig(root="runs/skills-pipeline/demos", batch_size=4,
+        data=DataConfig(root="runs/skills/demos", batch_size=4,
                         tasks=["robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk"]),
         model=_cpu_model(4, 23), loss=PriseLossConfig(decoder_weight=1.0),
         bpe=BPEConfig(vocab_size=200, min_frequency=5, max_token_length=20),

@@ -127,7 +127,7 @@ def cpu() -> PretrainSkillsConfig:
     task id), K = 6, widths 64, 30 epochs on the pipeline's pretraining tasks."""
     model = _cpu_model(num_tasks=4, object_state_dim=23)
     return PretrainSkillsConfig(
-        data=DataConfig(root="runs/skills-pipeline/demos", batch_size=4,
+        data=DataConfig(root="runs/skills/demos", batch_size=4,
                         tasks=["robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk"]),
         model=model, optim=OptimConfig(epochs=30, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
         log=LogConfig(run_dir="runs/skills/pretrain"),

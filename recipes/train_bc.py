@@ -88,7 +88,7 @@ def cpu() -> TrainBCConfig:
     """Minutes on a 2-core CPU: the skills-pipeline cpu sizes (pretraining: 30 epochs at lr 2e-3 on the pipeline's
     pretraining tasks; with stage=finetune use optim.epochs=150 optim.lr=3e-3 data.batch_size=2)."""
     return TrainBCConfig(
-        data=DataConfig(root="runs/skills-pipeline/demos", batch_size=4,
+        data=DataConfig(root="runs/skills/demos", batch_size=4,
                         tasks=["robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk"]),
         model=_cpu_model(),
         optim=OptimConfig(epochs=30, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
