@@ -7,10 +7,12 @@ prints the resolved config without running it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import logging
 import sys
+from pathlib import Path
 
 from torchrl_skills.utils.config import apply_overrides, config_to_dict, describe_config, json_safe
 
@@ -62,6 +64,60 @@ def make_config(job: str, preset: str = "cpu", overrides=()):
     return apply_overrides(module.PRESETS[preset](), list(overrides))
 
 
+_FORMAT = "%(levelname)s %(name)s: %(message)s"
+
+
+def run_dir_of(cfg) -> str | None:
+    """The run directory of a job's config (``log.run_dir``, ``run_dir`` or ``out_dir``), if it has one."""
+    for path in (("log", "run_dir"), ("run_dir",), ("out_dir",)):
+        node = cfg
+        for name in path:
+            node = getattr(node, name, None)
+        if isinstance(node, str) and node:
+            return node
+    return None
+
+
+@contextlib.contextmanager
+def _run_log(cfg, job: str):
+    """While a job runs: its DEBUG log (every epoch's metrics, ...) also goes to ``<run dir>/torchrl-skills.log``,
+    the terminal keeps INFO (stage headers, evaluations, every N-th epoch), and log lines do not break tqdm bars."""
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    root = logging.getLogger()
+    pkg = logging.getLogger("torchrl_skills")
+    previous = pkg.level
+    handler, path, restore = None, None, []
+    run_dir = run_dir_of(cfg)
+    if run_dir is not None and not Path(run_dir).is_file():
+        path = Path(run_dir) / "torchrl-skills.log"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            handler = logging.FileHandler(path)
+        except OSError:  # the job itself reports an unusable run directory
+            handler = None
+    try:
+        with logging_redirect_tqdm():
+            if handler is not None:
+                for h in root.handlers:  # the terminal keeps the root's level; the package logs DEBUG to the file
+                    if h.level == logging.NOTSET:
+                        restore.append(h)
+                        h.setLevel(max(root.level, logging.INFO))
+                handler.setLevel(logging.DEBUG)
+                handler.setFormatter(logging.Formatter("%(asctime)s " + _FORMAT))
+                root.addHandler(handler)
+                pkg.setLevel(logging.DEBUG)
+                logging.getLogger(__name__).info("%s: full log in %s", job, path)
+            yield
+    finally:
+        for h in restore:
+            h.setLevel(logging.NOTSET)
+        if handler is not None:
+            root.removeHandler(handler)
+            handler.close()
+        pkg.setLevel(previous)
+
+
 def job_help(job: str, preset: str = "cpu") -> str:
     """What ``torchrl-skills <job> --help`` prints: the job, its presets, and every config field with its meaning
     and its value in ``preset`` (from the fields' ``#:`` comments)."""
@@ -110,7 +166,7 @@ def main(argv=None) -> int:
         except ValueError as err:
             parser.error(str(err))
         return 0
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format=_FORMAT)
     if args.job == "list":
         for name in available_jobs():
             doc = (load_job(name).__doc__ or "").strip().split("\n")[0]
@@ -125,7 +181,8 @@ def main(argv=None) -> int:
         print(json.dumps(config_to_dict(cfg), indent=2))
         return 0
     try:
-        metrics = module.main(cfg)
+        with _run_log(cfg, args.job):
+            metrics = module.main(cfg)
     except (ValueError, KeyError, TypeError, FileNotFoundError) as err:
         # Bad input (unknown task, malformed dataset, ...): the message says what and how to fix it.
         if args.verbose:

@@ -63,3 +63,23 @@ def test_summary_json_is_valid_with_nan(capsys, monkeypatch):
     assert cli.main(["env-tour", "--preset", "smoke"]) == 0
     out = json.loads(capsys.readouterr().out)  # strict JSON: NaN would not parse in other tools
     assert out == {"loss": None, "nested": [1.0, None], "ok": 2}
+
+
+def test_terminal_gets_every_nth_epoch_and_the_run_log_gets_all(tmp_path):
+    """issue 15: a 20-metric INFO line per epoch drowned the terminal; now every ceil(epochs/10)-th epoch."""
+    import os
+    import subprocess
+    import sys
+
+    from torchrl_skills.testing import write_multitask_demos
+
+    write_multitask_demos(tmp_path / "runs" / "smoke" / "demos", per_task=1)
+    proc = subprocess.run(
+        [sys.executable, "-m", "torchrl_skills.recipes.cli", "pretrain-skills", "--preset", "smoke", "log.backend=none",
+         "optim.epochs=12", "segmentation_demos=0"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    logged = (tmp_path / "runs" / "smoke" / "pretrain-skills" / "torchrl-skills.log").read_text()
+    assert [e for e in range(1, 13) if f"pretrain-skills epoch {e}/12:" in logged] == list(range(1, 13))
+    assert [e for e in range(1, 13) if f"pretrain-skills epoch {e}/12:" in proc.stderr] == [2, 4, 6, 8, 10, 12]
+    assert "full log in runs/smoke/pretrain-skills/torchrl-skills.log" in proc.stderr

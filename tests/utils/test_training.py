@@ -46,11 +46,13 @@ def test_fit_resumes_after_kill_exactly(tmp_path):
 
     with pytest.raises(Killed):
         _run(tmp_path / "b", 4, hook=kill_at_3)
-    assert checkpoint_path(tmp_path / "b", 2).is_file() and not checkpoint_path(tmp_path / "b", 3).is_file()
+    # the checkpoint is written before the evaluation: the crash in epoch 3's evaluation keeps epoch 3's training
+    assert checkpoint_path(tmp_path / "b", 3).is_file() and not checkpoint_path(tmp_path / "b", 4).is_file()
     resumed, out = _run(tmp_path / "b", 4)
-    assert out["resumed_from"] == 2 and out["epoch"] == 4
+    assert out["resumed_from"] == 3 and out["epoch"] == 4
     assert [h["epoch"] for h in out["history"]] == [1, 2, 3, 4]
     assert out["history"][0]["success_rate"] == 0.5  # history of the killed run survives
+    assert "success_rate" not in out["history"][2]  # epoch 3's evaluation never finished
     assert torch.allclose(resumed.w, full.w)
     # a finished run does nothing more
     again, out2 = _run(tmp_path / "b", 4)

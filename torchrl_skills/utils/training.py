@@ -94,6 +94,7 @@ def fit(
     log_prefix: str = "train/",
     device: torch.device | str | None = None,
     extra_state: Mapping[str, Any] | None = None,
+    log_every: int | None = None,
 ) -> dict:
     """Train for ``epochs`` epochs with checkpoints and resume; returns ``{"history", "epoch", "resumed_from", "ckpt"}``.
 
@@ -109,13 +110,16 @@ def fit(
         checkpoint_every: save every N epochs (the last epoch is always saved).
         logger: a torchrl logger (``log_scalar``); None drops the metrics.
         grad_clip: max gradient norm (None: no clipping).
-        on_epoch_end: ``hook(epoch, train_metrics) -> eval metrics`` (e.g. rollouts); merged into the history
-            before the checkpoint is written.
+        on_epoch_end: ``hook(epoch, train_metrics) -> eval metrics`` (e.g. rollouts); merged into the history.
+            The epoch's checkpoint is written *before* the hook runs, so a crash in the evaluation never loses the
+            epoch just trained; when the hook returns metrics the checkpoint is rewritten with them.
         resume: start from the latest checkpoint in ``ckpt_dir`` when there is one.
         desc: progress-bar label.
         log_prefix: prefix of the logged training metrics.
         device: moves each batch there (None: leave it).
         extra_state: saved in every checkpoint (e.g. the resolved config).
+        log_every: the epoch metrics go to the log at INFO every N epochs, at the last epoch and after every
+            evaluation, at DEBUG otherwise (default: a tenth of ``epochs``).
 
     Raises:
         ValueError: ``epochs`` < 0 or ``checkpoint_every`` < 1.
@@ -165,18 +169,29 @@ def fit(
         metrics["epoch"] = epoch
         metrics["num_batches"] = count
         log_metrics(logger, {k: v for k, v in metrics.items() if k != "epoch"}, step=epoch, prefix=log_prefix)
+        history.append(metrics)
+        saving = epoch % checkpoint_every == 0 or epoch == epochs
+
+        def save():
+            return save_checkpoint(
+                checkpoint_path(ckpt_dir, epoch), modules, {"optimizer": optimizer}, epoch=epoch, history=history,
+                **dict(extra_state or {}),
+            )
+
+        if saving:  # before the evaluation: a crash there must not lose the epoch just trained
+            ckpt = save()
+        extra = {}
         if on_epoch_end is not None:
             loss_module.eval()
             extra = on_epoch_end(epoch, dict(metrics)) or {}
             log_metrics(logger, extra, step=epoch, prefix="eval/")
             metrics.update(extra)
-        history.append(metrics)
-        log.info("%s epoch %d/%d: %s", desc, epoch, epochs, {k: round(v, 4) if isinstance(v, float) else v for k, v in metrics.items()})
-        if epoch % checkpoint_every == 0 or epoch == epochs:
-            ckpt = save_checkpoint(
-                checkpoint_path(ckpt_dir, epoch), modules, {"optimizer": optimizer}, epoch=epoch, history=history,
-                **dict(extra_state or {}),
-            )
+            if saving and extra:
+                ckpt = save()
+        every = log_every or max(1, math.ceil(epochs / 10))
+        level = logging.INFO if (epoch % every == 0 or epoch == epochs or extra) else logging.DEBUG
+        log.log(level, "%s epoch %d/%d: %s", desc, epoch, epochs,
+                {k: round(v, 4) if isinstance(v, float) else v for k, v in metrics.items()})
     return {"history": history, "epoch": max(start, epochs), "resumed_from": resumed_from, "ckpt": ckpt}
 
 
