@@ -190,6 +190,7 @@ def collect_episodes(
     callback: Callable[[TensorDictBase, dict], None] | None = None,
     on_attempt: Callable[[dict], None] | None = None,
     progress_bar=None,
+    warn_short: bool = True,
 ) -> CollectResult:
     """Roll out ``policy`` until ``num_episodes`` episodes are kept or ``max_attempts`` are spent.
 
@@ -211,6 +212,7 @@ def collect_episodes(
             length, style = the expert's operator style); when given, episodes are not kept in memory.
         on_attempt: ``on_attempt(info)`` after every attempt, kept or not (``info`` also has ``kept``).
         progress_bar: a tqdm bar to advance by one per kept episode (optional).
+        warn_short: log a warning when the attempt budget runs out before ``num_episodes`` are kept.
 
     Returns:
         A :class:`CollectResult`. It may hold fewer than ``num_episodes`` episodes if the attempt budget
@@ -264,7 +266,7 @@ def collect_episodes(
         result.steps_per_second = steps / max(time.perf_counter() - t0, 1e-9)
         if progress_bar is not None:
             progress_bar.set_postfix(steps_s=f"{result.steps_per_second:.0f}", success=f"{result.successes}/{result.attempts}")
-    if result.kept < num_episodes:
+    if result.kept < num_episodes and warn_short:
         log.warning("collected %d/%d episodes in %d attempts (%d successes); raise max_attempts", result.kept,
                     num_episodes, result.attempts, result.successes)
     return result

@@ -59,11 +59,9 @@ import hashlib
 import json
 import logging
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
-
-from torchrl_skills.envs.experts.base import episode_seed
+from typing import Any
 
 __all__ = [
     "SHIFTS",
@@ -468,6 +466,8 @@ def collect_dataset(
     done_attempts = kept
     if resume and attempts_file.is_file():
         done_attempts = max(kept, int(json.loads(attempts_file.read_text()).get("attempts", kept)))
+    from torchrl_skills.envs.collect import collect_episodes
+
     envs: dict = {}
     bar = progress_bar(total=num_episodes, initial=kept, desc=f"collect {spec.suite}:{'+'.join(spec.tasks)[:30]}",
                        disable=None if progress else True)
@@ -485,18 +485,21 @@ def collect_dataset(
                 env = make_collection_env(spec, task, robot, seed=seed)
                 envs[(task, robot)] = (env, _make_expert(env, spec, seed))
             env, expert = envs[(task, robot)]
-            ep_seed = episode_seed(seed, index)
-            env.set_seed(ep_seed)
-            expert.reset(ep_seed)
-            td = env.rollout(spec.horizon, expert, break_when_any_done=True)
+            name = task if robot is None else f"{task}/{robot}"
+
+            def keep(td, info, name=name):
+                # the attempt count first: a kill never repeats an attempt
+                _write_json(attempts_file, {"attempts": info["attempt"] + 1})
+                writer.add_episode(td, task=name)
+
+            # one attempt of the shared collection loop (envs/collect.py): episode ``index`` is seeded with
+            # episode_seed(seed, index) for the env and the expert, and ends at success or the horizon
+            res = collect_episodes(env, expert, 1, success_only=success_only, seed=seed, start_attempt=index,
+                                   max_attempts=1, max_steps=spec.horizon, callback=keep, warn_short=False)
             attempt += 1
-            success = bool(td.get(("next", "success")).any())
-            if success_only and not success:
+            if not res.kept:
                 _write_json(attempts_file, {"attempts": attempt})
                 continue
-            name = task if robot is None else f"{task}/{robot}"
-            _write_json(attempts_file, {"attempts": attempt})  # before the episode: a kill never repeats an attempt
-            writer.add_episode(td, task=name)
             kept += 1
             bar.update(1)
         writer.close({"num_attempts": attempt})

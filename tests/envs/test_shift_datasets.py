@@ -114,17 +114,19 @@ def test_collection_resumes_and_is_deterministic(tmp_path, monkeypatch):
     spec = dataclasses.replace(make_shift_spec("camera", image_size=32, horizon=4).source("shift-1"))
     full = sd.collect_dataset(spec, tmp_path / "full", 2, seed=0, progress=False)
 
-    real = sd.episode_seed
+    from torchrl_skills.envs import collect as shared_loop  # the one collection loop both datasets use
+
+    real = shared_loop.episode_seed
 
     def crash_on_second(seed, i):
         if i == 1:
             raise RuntimeError("killed")
         return real(seed, i)
 
-    monkeypatch.setattr(sd, "episode_seed", crash_on_second)
+    monkeypatch.setattr(shared_loop, "episode_seed", crash_on_second)
     with pytest.raises(RuntimeError, match="killed"):
         sd.collect_dataset(spec, tmp_path / "resumed", 2, seed=0, progress=False)
-    monkeypatch.setattr(sd, "episode_seed", real)
+    monkeypatch.setattr(shared_loop, "episode_seed", real)
     resumed = sd.collect_dataset(spec, tmp_path / "resumed", 2, seed=0, progress=False)
     assert resumed.num_episodes == full.num_episodes == 2
     torch.testing.assert_close(resumed.td[keys.IMAGE], full.td[keys.IMAGE])
