@@ -35,14 +35,6 @@ def _steps(n, seed):
                        keys.ACTION: torch.rand(n, 2, generator=g) * 2 - 1}, [n])
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def _encoder():
     torch.manual_seed(0)
     enc = BNEncoder()

@@ -15,14 +15,6 @@ from torchrl_skills import studies as study
 SMOKE = dict(widths=(8, 16), blocks_per_stage=1, latent_dim=16)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 @pytest.fixture(scope="module")
 def videos(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("vid") / "ds", 4, lengths=[12, 12, 11, 12], image_size=16,
