@@ -158,3 +158,38 @@ def test_fit_model_checkpoint_round_trip_and_kind_check(tmp_path):
     assert not torch.equal(loaded.weight, model.weight)  # epoch 1 weights, before the second step
     with pytest.raises(ValueError, match="not a train-toy checkpoint"):
         load_model_checkpoint(tmp_path, "other", build, recipe="train-toy")
+
+
+def test_a_changed_config_is_refused_on_rerun(tmp_path):
+    """issue 11: rerunning a run directory with another config silently returned the old weights."""
+    from torchrl_skills.recipes import pretrain_skills as P
+    from torchrl_skills.testing import write_multitask_demos
+
+    write_multitask_demos(tmp_path / "demos", per_task=1)
+    cfg = P.smoke()
+    cfg.data.root, cfg.log.run_dir, cfg.segmentation_demos = str(tmp_path / "demos"), str(tmp_path / "run"), 0
+    first = P.main(cfg)
+    changed = P.smoke()
+    changed.data.root, changed.log.run_dir, changed.segmentation_demos = cfg.data.root, cfg.log.run_dir, 0
+    changed.optim.lr = 0.5
+    with pytest.raises(ValueError, match=r"optim.lr: 0.001 -> 0.5.*log.fresh=true"):
+        P.main(changed)
+    # extending the run (more epochs) and changing the logger are allowed
+    longer = P.smoke()
+    longer.data.root, longer.log.run_dir, longer.segmentation_demos = cfg.data.root, cfg.log.run_dir, 0
+    longer.optim.epochs, longer.log.backend = cfg.optim.epochs + 1, "csv"
+    assert P.main(longer)["epochs"] == cfg.optim.epochs + 1
+    # fewer epochs than the checkpoints hold is a change too
+    shorter = P.smoke()
+    shorter.data.root, shorter.log.run_dir, shorter.segmentation_demos = cfg.data.root, cfg.log.run_dir, 0
+    with pytest.raises(ValueError, match="optim.epochs"):
+        P.main(shorter)
+    # fresh=true starts over with the new config
+    changed.log.fresh = True
+    out = P.main(changed)
+    assert out["resumed_from"] == 0 and first["resumed_from"] == 0
+    with pytest.raises(ValueError, match="is a file"):
+        (tmp_path / "afile").write_text("x")
+        file_cfg = P.smoke()
+        file_cfg.data.root, file_cfg.log.run_dir = cfg.data.root, str(tmp_path / "afile")
+        P.main(file_cfg)

@@ -24,6 +24,7 @@ Examples:
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -35,7 +36,7 @@ from tensordict import TensorDictBase
 
 from torchrl_skills import keys
 from torchrl_skills.utils.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from torchrl_skills.utils.config import save_config
+from torchrl_skills.utils.config import config_to_dict, save_config
 from torchrl_skills.utils.run import NullLogger, progress, seed_everything
 
 __all__ = [
@@ -265,6 +266,8 @@ class LogConfig:
     """Logger: "wandb" (offline unless WANDB_MODE=online), "csv" or "none"."""
     project: str = "torchrl_skills"
     """wandb project."""
+    fresh: bool = False
+    """Start this run over: delete run_dir's checkpoints first (needed to rerun a run directory with a changed config)."""
 
     def __post_init__(self):
         if self.backend not in ("wandb", "csv", "none"):
@@ -540,11 +543,69 @@ def start_run(cfg, *, optim: OptimConfig | None = None, run_dir: str | os.PathLi
     """
     optim = optim if optim is not None else cfg.optim
     run_dir = Path(run_dir if run_dir is not None else cfg.log.run_dir)
+    if run_dir.is_file():
+        raise ValueError(f"run directory {run_dir} is a file; pass log.run_dir=<a directory>")
+    fresh = bool(getattr(getattr(cfg, "log", None), "fresh", False))
+    if fresh and (run_dir / "checkpoints").is_dir():
+        import shutil
+
+        log.warning("log.fresh=true: deleting the checkpoints of %s and starting over", run_dir)
+        shutil.rmtree(run_dir / "checkpoints")
+    check_rerun_config(cfg, run_dir)
     if optim.num_threads:
         torch.set_num_threads(optim.num_threads)
     seed_everything(optim.seed)
     save_config(cfg, run_dir / "config.json")
     return run_dir
+
+
+#: config fields a rerun may change without starting over: where and how it logs, threads, and (upwards only)
+#: the number of epochs, which extends the run
+RERUN_MAY_CHANGE = ("log.backend", "log.project", "log.fresh", "optim.num_threads", "optim.epochs")
+
+
+def _flatten(d: Mapping, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_rerun_config(cfg, run_dir: str | os.PathLike) -> None:
+    """Refuse to resume a run directory whose checkpoints were made with a different config.
+
+    A rerun resumes from the latest checkpoint; with other settings it would silently return the old weights.
+    Fields of :data:`RERUN_MAY_CHANGE` may differ (``optim.epochs`` only upwards).
+
+    Raises:
+        ValueError: the run has checkpoints and its ``config.json`` differs; the message lists every difference and
+            says how to start over (``log.fresh=true``) or where else to run (``log.run_dir=...``).
+    """
+    run_dir = Path(run_dir)
+    saved = run_dir / "config.json"
+    if not saved.is_file() or not (run_dir / "checkpoints").is_dir() or not any((run_dir / "checkpoints").iterdir()):
+        return
+    try:
+        old = _flatten(json.loads(saved.read_text()))
+    except json.JSONDecodeError:
+        return  # an unreadable config cannot be compared; the checkpoints' own checks still apply
+    new = _flatten(config_to_dict(cfg))
+    diffs = []
+    for key in sorted(set(old) & set(new)):  # a field added or removed since then is not a change of the run
+        a, b = old[key], new[key]
+        if a == b or key in RERUN_MAY_CHANGE and key != "optim.epochs":
+            continue
+        if key == "optim.epochs" and isinstance(a, int) and isinstance(b, int) and b >= a:
+            continue
+        diffs.append(f"{key}: {a!r} -> {b!r}")
+    if diffs:
+        raise ValueError(
+            f"{run_dir} holds checkpoints of a run with another config ({saved}); a rerun would resume it with "
+            f"the old weights. Differences: {'; '.join(diffs)}. Pass log.fresh=true to start over, or another "
+            "log.run_dir=...")
 
 
 def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, optim: OptimConfig,
