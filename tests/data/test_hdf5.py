@@ -197,9 +197,25 @@ def test_error_missing_robomimic_camera_hint(tmp_path):
     path = tmp_path / "low.hdf5"
     write_robomimic_hdf5(path, 2, image_names=(), image_size=8)
     with pytest.raises(KeyError, match=r"data/demo_0/obs has no key 'agentview_image'.*image_keys=\(\) for low-dim"):
-        import_robomimic(path, tmp_path / "out")
-    ds = import_robomimic(path, tmp_path / "out", image_keys=())
+        import_robomimic(path, tmp_path / "out", image_keys=["agentview_image"])
+    ds = import_robomimic(path, tmp_path / "out")  # the cameras are read from the file: none here
     assert keys.IMAGE not in ds.td.keys(True) and ds.td[keys.STATE].shape[-1] == 9
+
+
+def test_robomimic_cameras_are_inferred_from_the_file(tmp_path):
+    """issue 15: our own single-camera export could not be read back without image_keys=."""
+    from torchrl_skills.data.hdf5 import infer_robomimic_image_keys
+
+    path = tmp_path / "one_cam.hdf5"
+    write_robomimic_hdf5(path, 2, image_names=("robot0_eye_in_hand_image", "sideview_image"), image_size=8)
+    assert infer_robomimic_image_keys(path) == {"robot0_eye_in_hand_image": keys.WRIST_IMAGE,
+                                                "sideview_image": ("observation", "sideview_image")}
+    ds = import_robomimic(path, tmp_path / "out")
+    assert ds.td[keys.WRIST_IMAGE].shape[1:] == (3, 8, 8) and keys.IMAGE not in ds.td.keys(True)
+    assert ds.td["observation", "sideview_image"].shape[1:] == (3, 8, 8)
+    (tmp_path / "junk.hdf5").write_bytes(b"not an hdf5 file")  # left to the import's own error (tested below)
+    assert infer_robomimic_image_keys(tmp_path / "junk.hdf5") == {"agentview_image": keys.IMAGE,
+                                                                  "robot0_eye_in_hand_image": keys.WRIST_IMAGE}
 
 
 def test_error_lengths_differ(lib, tmp_path):

@@ -365,6 +365,29 @@ def _import(
     return _atomic_import(Path(root), overwrite, build)
 
 
+def infer_robomimic_image_keys(path: str | os.PathLike) -> dict:
+    """The cameras of a robomimic file: every ``obs`` entry of its first demo that is a uint8 ``[T, H, W, C]``
+    array (C 1, 3 or 4), mapped as :data:`ROBOMIMIC_IMAGE_KEYS` does (any other name -> ``("observation", name)``).
+
+    A file that cannot be read this way (not HDF5, no ``data/<demo>/obs``) gives :data:`ROBOMIMIC_IMAGE_KEYS`, so
+    that the import itself reports what is wrong with it, naming the file and key.
+    """
+    import h5py
+
+    try:
+        with h5py.File(Path(path), "r") as f:
+            data = f.get("data")
+            demos = sorted(k for k in data.keys() if "obs" in data[k]) if isinstance(data, h5py.Group) else []
+            if not demos:
+                return dict(ROBOMIMIC_IMAGE_KEYS)
+            obs = data[demos[0]]["obs"]
+            names = [n for n in obs if isinstance(obs[n], h5py.Dataset) and obs[n].dtype == np.uint8
+                     and obs[n].ndim == 4 and obs[n].shape[-1] in (1, 3, 4)]
+    except OSError:
+        return dict(ROBOMIMIC_IMAGE_KEYS)
+    return {n: ROBOMIMIC_IMAGE_KEYS.get(n, (keys.OBSERVATION, n)) for n in sorted(names)}
+
+
 def import_robomimic(
     path: str | os.PathLike | Sequence[str | os.PathLike],
     root: str | os.PathLike,
@@ -388,9 +411,10 @@ def import_robomimic(
 
     Keyword Args:
         image_keys: ``{hdf5 obs name: our key}``; a list of names maps the defaults of
-            :data:`ROBOMIMIC_IMAGE_KEYS` and any other name to ``("observation", name)``. Defaults to
-            ``agentview_image → keys.IMAGE``, ``robot0_eye_in_hand_image → keys.WRIST_IMAGE``; pass ``()`` for a
-            low-dim dataset. HWC uint8 images become CHW.
+            :data:`ROBOMIMIC_IMAGE_KEYS` and any other name to ``("observation", name)``. Defaults to the cameras
+            found in the file (:func:`infer_robomimic_image_keys`: ``agentview_image → keys.IMAGE``,
+            ``robot0_eye_in_hand_image → keys.WRIST_IMAGE``, others under ``"observation"``; none in a low-dim
+            file); ``()`` drops every camera. HWC uint8 images become CHW.
         state_keys: obs names concatenated into ``keys.STATE``. Defaults to :data:`ROBOMIMIC_STATE_KEYS`
             (joint pos 7 + gripper qpos 2).
         object_key: obs name stored as ``keys.OBJECT_STATE`` (None to skip). Defaults to ``"object"``.
@@ -423,7 +447,7 @@ def import_robomimic(
         (2, torch.Size([3, 8, 8]), torch.Size([9]), 'Lift')
     """
     if image_keys is None:
-        image_keys = ROBOMIMIC_IMAGE_KEYS
+        image_keys = infer_robomimic_image_keys(_paths(path)[0])
     elif not isinstance(image_keys, Mapping):
         image_keys = {n: ROBOMIMIC_IMAGE_KEYS.get(n, (keys.OBSERVATION, n)) for n in image_keys}
     if extra_keys is not None and not isinstance(extra_keys, Mapping):
