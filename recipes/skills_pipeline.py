@@ -375,7 +375,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
         collected = collect_demos(cfg.collect, demos)
         collected["collected"] = True
     timings["collect_s"] = round(time.time() - t0, 1)
-    spent = _SpentTime(run / "timings.json")
+    spent = _SpentTime(run / "timings.json", record=not cfg.report_only)
     spent.add("collect_s", timings["collect_s"])
     from torchrl_skills.data import DemoDataset
 
@@ -595,8 +595,8 @@ class _SpentTime:
     """Compute time per stage summed over every invocation on a run directory (``timings.json``, written
     atomically after each piece of work), so a rerun that reuses finished cells does not report ~0 s."""
 
-    def __init__(self, path: Path):
-        self.path = path
+    def __init__(self, path: Path, record: bool = True):
+        self.path, self.record = path, record
         try:
             self.data = json.loads(path.read_text()) if path.is_file() else {}
         except json.JSONDecodeError:
@@ -604,6 +604,8 @@ class _SpentTime:
             self.data = {}
 
     def add(self, stage: str, seconds: float) -> None:
+        if not self.record:  # report_only: nothing was computed
+            return
         self.data[stage] = round(self.data.get(stage, 0.0) + float(seconds), 1)
         self.data["invocations"] = self.data.get("invocations", 0) + (stage == "collect_s")
         tmp = self.path.with_name(self.path.name + ".tmp")
