@@ -67,20 +67,26 @@ def make_config(job: str, preset: str = "cpu", overrides=()):
 _FORMAT = "%(levelname)s %(name)s: %(message)s"
 
 
-def run_dir_of(cfg) -> str | None:
-    """The run directory of a job's config (``log.run_dir``, ``run_dir`` or ``out_dir``), if it has one."""
-    for path in (("log", "run_dir"), ("run_dir",), ("out_dir",)):
+def run_log_path(cfg) -> Path | None:
+    """Where a job's full log goes: ``<run dir>/torchrl-skills.log`` (``log.run_dir`` or ``run_dir``), or, for a
+    job that writes a dataset (``out_dir``), ``<out_dir>.torchrl-skills.log`` beside it (a dataset directory holds
+    only the dataset)."""
+    for path in (("log", "run_dir"), ("run_dir",)):
         node = cfg
         for name in path:
             node = getattr(node, name, None)
         if isinstance(node, str) and node:
-            return node
+            return Path(node) / "torchrl-skills.log"
+    out = getattr(cfg, "out_dir", None)
+    if isinstance(out, str) and out:
+        out = Path(out)
+        return out.with_name(out.name + ".torchrl-skills.log")
     return None
 
 
 @contextlib.contextmanager
 def _run_log(cfg, job: str):
-    """While a job runs: its DEBUG log (every epoch's metrics, ...) also goes to ``<run dir>/torchrl-skills.log``,
+    """While a job runs: its DEBUG log (every epoch's metrics, ...) also goes to :func:`run_log_path`,
     the terminal keeps INFO (stage headers, evaluations, every N-th epoch), and log lines do not break tqdm bars."""
     from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -88,9 +94,8 @@ def _run_log(cfg, job: str):
     pkg = logging.getLogger("torchrl_skills")
     previous = pkg.level
     handler, path, restore = None, None, []
-    run_dir = run_dir_of(cfg)
-    if run_dir is not None and not Path(run_dir).is_file():
-        path = Path(run_dir) / "torchrl-skills.log"
+    path = run_log_path(cfg)
+    if path is not None and not path.parent.is_file():
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             handler = logging.FileHandler(path)
