@@ -131,3 +131,46 @@ def test_observation_encoder_errors():
 
 def test_mlp_encoder():
     assert MLPEncoder(4, 6, hidden=(8, 8))(torch.zeros(3, 2, 4)).shape == (3, 2, 6)
+
+
+def test_observation_encoder_says_what_is_missing_on_a_wrong_object_state():
+    """issue 15: the skill actor in an env without PadObservation failed with "Failed while executing module '1'"."""
+    import pytest
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_skills import keys
+    from torchrl_skills.modules import ObservationEncoder
+
+    enc = ObservationEncoder(state_dim=9, object_state_dim=23)
+    td = TensorDict({keys.STATE: torch.zeros(2, 9), keys.OBJECT_STATE: torch.zeros(2, 10)}, [2])
+    with pytest.raises(ValueError, match=r"has 10 dims, the model was built for 23.*PadObservation"):
+        enc(td)
+    td = TensorDict({keys.STATE: torch.zeros(2, 7), keys.OBJECT_STATE: torch.zeros(2, 23)}, [2])
+    with pytest.raises(ValueError, match=r"has 7 dims.*state_dim=9"):
+        enc(td)
+    ok = TensorDict({keys.STATE: torch.zeros(2, 9), keys.OBJECT_STATE: torch.zeros(2, 23)}, [2])
+    assert enc(ok)[keys.FEATURE].shape == (2, 32)
+
+
+def test_skill_actor_error_chain_names_the_padding():
+    """Through the acting chain the first error is torchrl's "Failed while executing module"; ours is its cause."""
+    import pytest
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_skills import keys
+    from torchrl_skills.modules import make_skill_actor, make_skill_model
+    from torchrl_skills.modules.skill_config import SkillModelConfig
+
+    cfg = SkillModelConfig(num_skills=3, image_keys=(), state_dim=9, object_state_dim=23, q_hidden=8, markov_w_hidden=8)
+    actor = make_skill_actor(make_skill_model(cfg))
+    td = TensorDict({keys.STATE: torch.zeros(9), keys.OBJECT_STATE: torch.zeros(10),
+                     keys.IS_INIT: torch.ones(1, dtype=torch.bool)}, [])
+    with pytest.raises(Exception) as info:
+        actor(td)
+    chain, err = [], info.value
+    while err is not None:
+        chain.append(str(err))
+        err = err.__cause__ or err.__context__
+    assert any("PadObservation" in c and "has 10 dims" in c for c in chain), chain

@@ -369,7 +369,17 @@ class ObservationEncoder(TensorDictModuleBase):
         if state is not None:
             parts.append(state.to(parts[0].dtype if parts else torch.get_default_dtype()))
         if self.object_state_dim > 0:
-            parts.append(self._get(tensordict, k.object_state, "object state").to(parts[0].dtype))
+            obj = self._get(tensordict, k.object_state, "object state")
+            if obj.shape[-1] != self.object_state_dim:
+                raise ValueError(
+                    f"ObservationEncoder: {k.object_state!r} has {obj.shape[-1]} dims, the model was built for "
+                    f"{self.object_state_dim}. Pad the env's object state as the training demos were "
+                    f"(env.append_transform(PadObservation({k.object_state!r}, {self.object_state_dim})), from "
+                    "torchrl_skills.utils.training), or build the model with the env's object_state_dim")
+            parts.append(obj.to(parts[0].dtype if parts else torch.get_default_dtype()))
+        if state is not None and state.shape[-1] != self.state_dim:
+            raise ValueError(f"ObservationEncoder: {k.state!r} has {state.shape[-1]} dims, the model was built for "
+                             f"state_dim={self.state_dim}; build it with the env's state size")
         if task is not None:
             parts.append(task)
         if not parts:
