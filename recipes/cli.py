@@ -93,7 +93,7 @@ def _run_log(cfg, job: str):
     root = logging.getLogger()
     pkg = logging.getLogger("torchrl_skills")
     previous = pkg.level
-    handler, path, restore = None, None, []
+    handler, restore = None, []
     path = run_log_path(cfg)
     if path is not None and not path.parent.is_file():
         try:
@@ -123,9 +123,14 @@ def _run_log(cfg, job: str):
         pkg.setLevel(previous)
 
 
+def _print_jobs(indent: str = "") -> None:
+    for name in available_jobs():
+        print(f"{indent}{name:18s} {(load_job(name).__doc__ or '').strip().splitlines()[0]}")
+
+
 def job_help(job: str, preset: str = "cpu") -> str:
     """What ``torchrl-skills <job> --help`` prints: the job, its presets, and every config field with its meaning
-    and its value in ``preset`` (from the fields' ``#:`` comments)."""
+    and its value in ``preset`` (the field docs of :func:`~torchrl_skills.utils.config.field_docs`)."""
     module = load_job(job)
     doc = (module.__doc__ or "").strip()
     lines = [f"usage: torchrl-skills {job} [--preset {'|'.join(module.PRESETS)}] [--show] [-v] [key=value ...]", "",
@@ -163,8 +168,7 @@ def main(argv=None) -> int:
         if args.job in (None, "list"):
             parser.print_help()
             print("\njobs (torchrl-skills <job> --help lists a job's fields):")
-            for name in available_jobs():
-                print(f"  {name:18s} {(load_job(name).__doc__ or '').strip().splitlines()[0]}")
+            _print_jobs("  ")
             return 0
         try:
             print(job_help(args.job, args.preset))
@@ -173,9 +177,7 @@ def main(argv=None) -> int:
         return 0
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format=_FORMAT)
     if args.job == "list":
-        for name in available_jobs():
-            doc = (load_job(name).__doc__ or "").strip().split("\n")[0]
-            print(f"{name:18s} {doc}")
+        _print_jobs()
         return 0
     try:
         module = load_job(args.job)
