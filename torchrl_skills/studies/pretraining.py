@@ -199,7 +199,8 @@ def pretrain_encoder(
                                 pad=pad, seed=s)
 
     buffer = buffer_of(train_ds, seed + start)
-    val_set = [b for b in (buffer_of(val_ds, seed + 10_000).sample() for _ in range(val_batches))] if val_ds else []
+    val_buffer = buffer_of(val_ds, seed + 10_000) if val_ds else None
+    val_set = [val_buffer.sample() for _ in range(val_batches)] if val_buffer is not None else []
     eval_every = eval_every or max(1, steps // 10)
     every = checkpoint_every or eval_every
 
