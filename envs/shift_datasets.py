@@ -35,7 +35,9 @@ Datasets are written with :class:`~torchrl_skills.data.DemoWriter` under
 ``<root>/<suite>/<fingerprint>`` (the fingerprint hashes the :class:`CollectionSpec`, the episode count and the
 seed), so two magnitudes or two shifts that need the same data share one copy, a complete dataset is reused
 and a killed collection resumes after its last complete episode. Pretraining videos keep their actions
-(stored, though the video objectives do not need them).
+(stored, though the video objectives do not need them). A dataset that mixes robots (the morphology shift's
+``+others`` and ``held-out-5``) leaves out the proprio state, whose size differs across robots
+(:func:`robot_specific_entries`; the metadata lists the dropped entries).
 
 Reference:
     Zhao, Karamcheti, Kollar, Finn, Liang, "What Makes Representation Learning from Videos Hard for
@@ -71,6 +73,7 @@ __all__ = [
     "make_collection_env",
     "make_shift_dataset",
     "make_target_demos",
+    "robot_specific_entries",
     "collect_dataset",
     "ML10_RELATED",
 ]
@@ -458,7 +461,11 @@ def collect_dataset(
                 f"{root}: holds a different dataset (fingerprint {meta.get('shift_dataset', {}).get('fingerprint')!r}, "
                 f"expected {fingerprint!r}); delete the folder or pick another root"
             )
-    info = {"fingerprint": fingerprint, "spec": spec.to_dict(), "seed": seed, "success_only": success_only}
+    # proprio differs in size across robots (Panda 9, UR5e 12, IIWA / Jaco / Kinova3 13): a dataset that mixes
+    # robots keeps only the entries every robot shares (images, object state, actions); pretraining needs no more
+    dropped = robot_specific_entries(spec)
+    info = {"fingerprint": fingerprint, "spec": spec.to_dict(), "seed": seed, "success_only": success_only,
+            "dropped_entries": [".".join(k) for k in dropped]}
     writer = DemoWriter(root, metadata={**(metadata or {}), "shift_dataset": info}, resume=resume)
     # attempts made so far (with success_only, failed attempts leave no episode behind), kept next to the data
     attempts_file = root.with_name(root.name + ".attempts.json")
@@ -490,7 +497,7 @@ def collect_dataset(
             def keep(td, info, name=name):
                 # the attempt count first: a kill never repeats an attempt
                 _write_json(attempts_file, {"attempts": info["attempt"] + 1})
-                writer.add_episode(td, task=name)
+                writer.add_episode(td.exclude(*dropped) if dropped else td, task=name)
 
             # one attempt of the shared collection loop (envs/collect.py): episode ``index`` is seeded with
             # episode_seed(seed, index) for the env and the expert, and ends at success or the horizon
@@ -508,6 +515,22 @@ def collect_dataset(
         for env, _ in envs.values():
             env.close()
     return DemoDataset.open(root)
+
+
+def robot_specific_entries(spec: CollectionSpec) -> tuple[tuple[str, ...], ...]:
+    """The entries a dataset of ``spec`` leaves out: the proprio state when it mixes robots, else none.
+
+    Examples:
+        >>> robot_specific_entries(make_shift_spec("morphology").source("held-out-5"))
+        (('observation', 'state'), ('next', 'observation', 'state'))
+        >>> robot_specific_entries(make_shift_spec("morphology").source("held-out-1"))
+        ()
+    """
+    from torchrl_skills import keys
+
+    if len(set(spec.robots)) <= 1:
+        return ()
+    return (keys.STATE, (keys.NEXT, *keys.STATE))
 
 
 def _dataset_root(root, spec: CollectionSpec, kind: str, num: int, seed: int) -> Path:

@@ -176,3 +176,22 @@ def test_metaworld_noise_shift_shares_the_camera_target():
         make_shift_spec("camera", suite="robosuite")
     with pytest.raises(ValueError, match="suite must be one of"):
         make_shift_spec("noise", suite="libero")
+
+
+def test_mixed_robot_videos_leave_out_the_proprio_state(tmp_path):
+    """Sawyer (proprio 9) and IIWA (13) in one dataset: written without the proprio state, images kept per robot.
+
+    Before, the second robot's episode was refused ("has shape [13]; the dataset stores shape [9]").
+    """
+    spec = dataclasses.replace(make_shift_spec("morphology", image_size=16, horizon=3).source("held-out-5"),
+                               robots=("Sawyer", "IIWA"))
+    assert sd.robot_specific_entries(spec) == (keys.STATE, (keys.NEXT, *keys.STATE))
+    ds = sd.collect_dataset(spec, tmp_path / "mixed", 2, seed=0, progress=False)
+    assert ds.num_episodes == 2
+    assert keys.STATE not in ds.td.keys(True) and (keys.NEXT, *keys.STATE) not in ds.td.keys(True)
+    assert ds.td[keys.IMAGE].shape[-3:] == (3, 16, 16) and ds.td[keys.ACTION].shape[-1] == 7
+    assert ds.metadata["shift_dataset"]["dropped_entries"] == ["observation.state", "next.observation.state"]
+    # one robot: nothing is left out
+    single = dataclasses.replace(spec, robots=("IIWA",))
+    assert sd.robot_specific_entries(single) == ()
+    assert keys.STATE in sd.collect_dataset(single, tmp_path / "one", 1, seed=0, progress=False).td.keys(True)
