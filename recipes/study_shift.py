@@ -99,6 +99,9 @@ class PretrainConfig:
     num_candidates: int = 4
     #: steps of each frozen probe (the encoder selection and the probe-MSE table)
     probe_steps: int = 300
+    #: target demos of those probes (None: the smallest of bc.demo_counts). Fix it when sweeping demo counts, so
+    #: every count uses the same encoder snapshot
+    probe_demos: Optional[int] = None
 
     def __post_init__(self):
         bad = [o for o in self.objectives if o not in _OBJECTIVES]
@@ -109,6 +112,8 @@ class PretrainConfig:
         if self.num_candidates < 1 or self.probe_steps < 1:
             raise ValueError(f"pretrain.num_candidates and pretrain.probe_steps must be >= 1, got "
                              f"{self.num_candidates}, {self.probe_steps}")
+        if self.probe_demos is not None and self.probe_demos < 1:
+            raise ValueError(f"pretrain.probe_demos must be >= 1 (or None), got {self.probe_demos}")
         if self.steps < 1 or self.batch_frames < 2 or self.lr <= 0:
             raise ValueError(f"pretrain: need steps >= 1, batch_frames >= 2, lr > 0; got {self.steps}, {self.batch_frames}, {self.lr}")
 
@@ -266,6 +271,8 @@ def _fingerprint(cfg: StudyShiftConfig) -> str:
     d["bc"].pop("references", None)
     d["bc"].pop("demo_counts", None)
     d["pretrain"].pop("objectives", None)
+    if d["pretrain"].get("probe_demos") is None:  # None is what every run before the option did
+        d["pretrain"].pop("probe_demos", None)
     return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -342,7 +349,11 @@ def _run(cfg: StudyShiftConfig) -> dict:
         return FitVidEncoder(image_size=size, widths=model["widths"], blocks_per_stage=model["blocks_per_stage"],
                              latent_dim=model["latent_dim"])
 
-    probe_train = demo_steps(min(cfg.bc.demo_counts))
+    probe_demos = cfg.pretrain.probe_demos or min(cfg.bc.demo_counts)
+    if probe_demos > demos.num_episodes:
+        raise ValueError(f"pretrain.probe_demos={probe_demos} > the {demos.num_episodes} target demos collected "
+                         f"(the largest of bc.demo_counts); lower it or add a larger demo count")
+    probe_train = demo_steps(probe_demos)
     probe_kw = dict(steps=pc.probe_steps, batch_size=min(64, cfg.bc.batch_size), hidden=tuple(cfg.bc.hidden[:2]),
                     seed=cfg.seed)
     random_probe = study.probe_mse(random_encoder(cfg.seed), probe_train, val, **probe_kw)

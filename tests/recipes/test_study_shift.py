@@ -1,6 +1,8 @@
 """study-shift: the smoke preset runs in-process, writes its tables and figure, and a killed sweep resumes."""
 from __future__ import annotations
 
+import dataclasses
+
 import csv
 import json
 
@@ -93,6 +95,18 @@ def test_config_validation():
     with pytest.raises(ValueError, match="at least the probe's step budget"):
         study_shift.BCConfig(steps=1500, finetune_steps=150)
     assert study_shift.BCConfig(modes=["frozen"], steps=1500, finetune_steps=150).finetune_steps == 150
+    with pytest.raises(ValueError, match="probe_demos"):
+        study_shift.PretrainConfig(probe_demos=0)
+
+
+def test_probe_demos_none_keeps_the_fingerprint_of_earlier_runs():
+    """probe_demos=None is what every run made before the option did: their run directories must still resume."""
+    cfg = study_shift.cpu()
+    # the fingerprint of `--preset cpu shift=camera` before the option existed (docs/results-shift.md's run); a
+    # deliberate change of the cpu preset changes it too: then update this value
+    assert study_shift._fingerprint(cfg) == "8630419801fb"
+    fixed = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, probe_demos=10))
+    assert study_shift._fingerprint(fixed) != study_shift._fingerprint(cfg)
     for name, preset in study_shift.PRESETS.items():
         assert isinstance(preset(), study_shift.StudyShiftConfig), name
 
