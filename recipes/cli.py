@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import importlib
 import json
 import logging
@@ -28,6 +29,7 @@ JOBS = {
     "pretrain-prise": "pretrain_prise",
     "finetune-prise": "finetune_prise",
     "task-prediction": "task_prediction",
+    "verify": "verify",
 }
 
 
@@ -175,6 +177,10 @@ def main(argv=None) -> int:
         except ValueError as err:
             parser.error(str(err))
         return 0
+    if args.job == "verify":  # `torchrl-skills verify DIR [DIR ...]`: bare arguments are dataset directories
+        bare = [o for o in args.overrides if "=" not in o]
+        if bare:
+            args.overrides = [o for o in args.overrides if "=" in o] + ["paths=[" + ",".join(bare) + "]"]
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format=_FORMAT)
     if args.job == "list":
         _print_jobs()
@@ -188,14 +194,24 @@ def main(argv=None) -> int:
         print(json.dumps(config_to_dict(cfg), indent=2))
         return 0
     try:
+        from torchrl_skills.utils.training import check_config_devices
+
+        check_config_devices(cfg)  # before any work: optim.device=cuda on a CPU machine is one line, not a traceback
         with _run_log(cfg, args.job):
             metrics = module.main(cfg)
-    except (ValueError, KeyError, TypeError, FileNotFoundError) as err:
+    except (ValueError, KeyError, TypeError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
+            PermissionError) as err:
         # Bad input (unknown task, malformed dataset, ...): the message says what and how to fix it.
         if args.verbose:
             raise
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"torchrl-skills {args.job}: error: {msg} (rerun with -v for the traceback)", file=sys.stderr)
+        return 2
+    except OSError as err:
+        if args.verbose or err.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES):
+            raise
+        print(f"torchrl-skills {args.job}: error: {err.strerror or err} (rerun with -v for the traceback)",
+              file=sys.stderr)
         return 2
     print(json.dumps(json_safe(metrics), indent=2, default=str, allow_nan=False))
     return 0

@@ -111,7 +111,11 @@ def _open_h5(path: Path):
         raise FileNotFoundError(f"{path}: no such file")
     if not h5py.is_hdf5(path):
         raise ValueError(f"{path}: not an HDF5 file; expected a robomimic / LIBERO demo file (.hdf5)")
-    f = h5py.File(path, "r")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise ValueError(f"{path}: cannot be opened as HDF5 ({err}); the file is truncated or corrupt: copy it again "
+                         "or regenerate it") from err
     if "data" not in f:
         found = sorted(f.keys())
         f.close()
@@ -123,17 +127,30 @@ def _demo_list(f, path: Path, filter_key: str | None) -> list[str]:
     import h5py
 
     data = f["data"]
-    demos = [k for k in data.keys() if isinstance(data[k], h5py.Group)]
+    groups = [k for k in data.keys() if isinstance(data[k], h5py.Group)]
+    demos = [k for k in groups if "actions" in data[k]]
+    not_demos = sorted(set(groups) - set(demos))
+    if not_demos:
+        logger.warning("%s: skipping %d group(s) under data/ that hold no 'actions' (not demos): %s", path,
+                       len(not_demos), not_demos[:5])
+    # every mask must name demos that exist, chosen or not, and name each at most once
+    if "mask" in f:
+        for mk in f["mask"].keys():
+            listed = [_as_str(x) for x in f["mask"][mk][()]]
+            missing = sorted(set(listed) - set(demos))
+            if missing:
+                raise KeyError(f"{path}: mask/{mk} lists demos that are not in data/: {missing[:5]}; fix the mask "
+                               "(robomimic's filter keys name data/<demo> groups)")
+            dups = sorted({x for x in listed if listed.count(x) > 1})
+            if dups:
+                raise ValueError(f"{path}: mask/{mk} lists demos more than once: {dups[:5]}; each demo may appear "
+                                 "once per mask")
     if filter_key is not None:
         masks = f["mask"] if "mask" in f else None
         if masks is None or filter_key not in masks:
             found = sorted(masks.keys()) if masks is not None else []
             raise KeyError(f"{path}: no mask/{filter_key} (found filter keys: {found}); pass filter_key=None or one of them")
-        wanted = [_as_str(x) for x in masks[filter_key][()]]
-        missing = sorted(set(wanted) - set(demos))
-        if missing:
-            raise KeyError(f"{path}: mask/{filter_key} lists demos that are not in data/: {missing[:5]}")
-        demos = wanted
+        demos = [_as_str(x) for x in masks[filter_key][()]]
     if not demos:
         raise ValueError(f"{path}: data/ holds no demo groups" + (f" in mask/{filter_key}" if filter_key else ""))
     return sorted_demo_names(demos)
@@ -146,19 +163,34 @@ def _read(group, name: str, where: str, hint: str):
 
 
 def _check_numeric(arr: np.ndarray, where: str) -> None:
+    if np.issubdtype(arr.dtype, np.complexfloating):
+        raise TypeError(f"{where} has complex dtype {arr.dtype}; expected a real numeric array")
     if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
         raise TypeError(f"{where} has dtype {arr.dtype}; expected a numeric array")
+
+
+def _check_finite(arr: np.ndarray, where: str) -> None:
+    if np.issubdtype(arr.dtype, np.floating):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            steps = np.nonzero(bad.reshape(arr.shape[0], -1).any(-1))[0][:10].tolist() if arr.ndim else []
+            raise ValueError(f"{where} has {int(bad.sum())} NaN or inf values (steps {steps}); expected finite "
+                             "values: drop or repair the demo")
 
 
 def _check_image(arr: np.ndarray, where: str) -> None:
     if arr.dtype != np.uint8:
         raise TypeError(f"{where} has dtype {arr.dtype}; expected uint8 HWC images")
-    if arr.ndim != 4 or arr.shape[-1] not in (1, 3, 4):
+    if arr.ndim == 4 and arr.shape[-1] == 4:
+        raise ValueError(f"{where} has 4 channels (RGBA or RGB-D?); expected (T, H, W, 3) uint8 RGB images: drop "
+                         "the 4th channel (arr[..., :3]) before importing, or leave this key out of image_keys")
+    if arr.ndim != 4 or arr.shape[-1] not in (1, 3):
         raise ValueError(f"{where} has shape {list(arr.shape)}; expected (T, H, W, 3) uint8 HWC images")
 
 
 def _lowdim(arr: np.ndarray, where: str) -> np.ndarray:
     _check_numeric(arr, where)
+    _check_finite(arr, where)
     if arr.ndim == 1:
         arr = arr[:, None]
     if arr.ndim != 2:
@@ -284,6 +316,12 @@ def _paths(path) -> list[Path]:
     paths = [Path(p) for p in path]
     if not paths:
         raise ValueError("no HDF5 file given")
+    seen = {}
+    for p in paths:
+        real = p.resolve()
+        if real in seen:
+            raise ValueError(f"{p}: given twice (also as {seen[real]}); its demos would be imported twice")
+        seen[real] = p
     return paths
 
 
@@ -323,51 +361,62 @@ def _import(
         source = {"format": fmt, "files": [str(p) for p in paths], "demos": [], "attrs": []}
         masks: dict[str, list[int]] = {}
         layout = None
-        with DemoWriter(tmp, metadata={**dict(metadata or {}), "source": source}) as writer:
-            for fi, path in enumerate(paths):
-                f = _open_h5(path)
-                try:
-                    attrs = {k: _jsonable(v) for k, v in f["data"].attrs.items() if k != "bddl_file_content"}
-                    if fmt == "libero" and flip is not None and attrs.get("macros_image_convention") == "opencv":
-                        logger.warning("%s: macros_image_convention is 'opencv' (images already upright) but "
-                                       "flip_images=%r flips them; pass flip_images=False", path, flip_images)
-                    source["attrs"].append(attrs)
-                    file_task, file_language = task_language(path, f)
-                    demos = _demo_list(f, path, filter_key)
-                    names_to_ep = {}
-                    for demo in progress(demos, desc=f"importing {path.name}", disable=True if len(demos) < 50 else None):
-                        td, td_layout = _read_demo(f, path, demo, image_keys=image_keys, state_keys=state_keys,
-                                        object_key=object_key, extra_keys=extra_keys, flip=flip, hint=hint)
-                        layout = layout or td_layout
-                        dattrs = f["data"][demo].attrs
-                        t = task if task is not None else (_as_str(dattrs["task"]) if "task" in dattrs else file_task)
-                        lang = language if language is not None else (
-                            _as_str(dattrs["language"]) if "language" in dattrs else file_language)
+        # no `with`: a failed import deletes tmp, so the writer's "resume it" advice would point nowhere
+        writer = DemoWriter(tmp, metadata={**dict(metadata or {}), "source": source})
+        for fi, path in enumerate(paths):
+            f = _open_h5(path)
+            demo = None
+            try:
+                attrs = {k: _jsonable(v) for k, v in f["data"].attrs.items() if k != "bddl_file_content"}
+                if fmt == "libero" and flip is not None and attrs.get("macros_image_convention") == "opencv":
+                    logger.warning("%s: macros_image_convention is 'opencv' (images already upright) but "
+                                   "flip_images=%r flips them; pass flip_images=False", path, flip_images)
+                source["attrs"].append(attrs)
+                file_task, file_language = task_language(path, f)
+                demos = _demo_list(f, path, filter_key)
+                names_to_ep = {}
+                for demo in progress(demos, desc=f"importing {path.name}", disable=True if len(demos) < 50 else None):
+                    td, td_layout = _read_demo(f, path, demo, image_keys=image_keys, state_keys=state_keys,
+                                    object_key=object_key, extra_keys=extra_keys, flip=flip, hint=hint)
+                    layout = layout or td_layout
+                    dattrs = f["data"][demo].attrs
+                    t = task if task is not None else (_as_str(dattrs["task"]) if "task" in dattrs else file_task)
+                    lang = language if language is not None else (
+                        _as_str(dattrs["language"]) if "language" in dattrs else file_language)
+                    try:
                         ep = writer.add_episode(td, task=t, language=lang)
-                        names_to_ep[demo] = ep
-                        source["demos"].append([fi, demo])
-                    if "mask" in f:
-                        for mk in f["mask"].keys():
-                            ids = [names_to_ep[_as_str(n)] for n in f["mask"][mk][()] if _as_str(n) in names_to_ep]
-                            masks.setdefault(mk, []).extend(ids)
-                finally:
-                    f.close()
-            env_args = source["attrs"][0].get("env_args")
-            writer.close(extra_metadata={
-                "source": source,
-                "state_layout": layout,
-                "image_keys": {name: list(k) if isinstance(k, tuple) else k for name, k in image_keys.items()},
-                "flip_images": flip,
-                "masks": {k: sorted(v) for k, v in masks.items()},
-                "env_args": json.loads(env_args) if isinstance(env_args, str) else env_args,
-            })
+                    except (ValueError, TypeError, KeyError) as err:
+                        # the writer names its hidden temporary directory: name the user's file and demo
+                        msg = str(err.args[0] if err.args else err).replace(f"{tmp}: ", "").replace(str(tmp), str(root))
+                        raise type(err)(f"{path}: data/{demo}: {msg}") from err
+                    names_to_ep[demo] = ep
+                    source["demos"].append([fi, demo])
+                if "mask" in f:
+                    for mk in f["mask"].keys():
+                        ids = [names_to_ep[_as_str(n)] for n in f["mask"][mk][()] if _as_str(n) in names_to_ep]
+                        masks.setdefault(mk, []).extend(ids)
+            except OSError as err:  # h5py's raw message for a truncated or corrupt file names neither
+                where = f"{path}" + (f": data/{demo}" if demo else "")
+                raise ValueError(f"{where}: cannot be read ({err}); the HDF5 file is truncated or corrupt: "
+                                 "copy it again or regenerate it") from err
+            finally:
+                f.close()
+        env_args = source["attrs"][0].get("env_args")
+        writer.close(extra_metadata={
+            "source": source,
+            "state_layout": layout,
+            "image_keys": {name: list(k) if isinstance(k, tuple) else k for name, k in image_keys.items()},
+            "flip_images": flip,
+            "masks": {k: sorted(v) for k, v in masks.items()},
+            "env_args": json.loads(env_args) if isinstance(env_args, str) else env_args,
+        })
 
     return _atomic_import(Path(root), overwrite, build)
 
 
 def infer_robomimic_image_keys(path: str | os.PathLike) -> dict:
     """The cameras of a robomimic file: every ``obs`` entry of its first demo that is a uint8 ``[T, H, W, C]``
-    array (C 1, 3 or 4), mapped as :data:`ROBOMIMIC_IMAGE_KEYS` does (any other name -> ``("observation", name)``).
+    array (C 1 or 3), mapped as :data:`ROBOMIMIC_IMAGE_KEYS` does (any other name -> ``("observation", name)``).
 
     A file that cannot be read this way (not HDF5, no ``data/<demo>/obs``) gives :data:`ROBOMIMIC_IMAGE_KEYS`, so
     that the import itself reports what is wrong with it, naming the file and key.
@@ -382,7 +431,7 @@ def infer_robomimic_image_keys(path: str | os.PathLike) -> dict:
                 return dict(ROBOMIMIC_IMAGE_KEYS)
             obs = data[demos[0]]["obs"]
             names = [n for n in obs if isinstance(obs[n], h5py.Dataset) and obs[n].dtype == np.uint8
-                     and obs[n].ndim == 4 and obs[n].shape[-1] in (1, 3, 4)]
+                     and obs[n].ndim == 4 and obs[n].shape[-1] in (1, 3)]
     except OSError:
         return dict(ROBOMIMIC_IMAGE_KEYS)
     return {n: ROBOMIMIC_IMAGE_KEYS.get(n, (keys.OBSERVATION, n)) for n in sorted(names)}

@@ -25,6 +25,8 @@ import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 
 from torchrl_skills import keys
+from torchrl_skills.data.integrity import (CHECKSUM_ALGORITHM, check_free_space, check_leaves, check_loaded, leaf_nbytes,
+                                           storage_checksums)
 
 __all__ = ["DemoWriter", "METADATA_FILE", "FORMAT_NAME", "FORMAT_VERSION", "read_metadata"]
 
@@ -39,7 +41,7 @@ FORMAT_VERSION = 1
 #: Entries of the metadata that the writer owns; caller metadata may not use these names.
 RESERVED_METADATA = (
     "format", "format_version", "complete", "created", "closed", "versions", "tasks", "episodes",
-    "num_episodes", "num_steps", "schema", "max_steps",
+    "num_episodes", "num_steps", "schema", "max_steps", "checksums",
 )
 
 
@@ -238,7 +240,9 @@ class DemoWriter:
                 if not keep:
                     shutil.rmtree(child, ignore_errors=True)
         for child in list(self.root.iterdir()):
-            if child.name.startswith(f".{STORAGE_DIR}.tmp"):
+            if child.name.startswith(f".{METADATA_FILE}.tmp-"):  # a killed process's half-written metadata
+                child.unlink(missing_ok=True)
+            elif child.name.startswith(f".{STORAGE_DIR}.tmp"):
                 shutil.rmtree(child, ignore_errors=True)
             elif child.name.startswith(f".{STORAGE_DIR}.old"):
                 if (self.root / STORAGE_DIR).is_dir():
@@ -377,9 +381,15 @@ class DemoWriter:
         final = self._chunk_dir(episode)
         tmp = final.with_name(f".tmp-{final.name}")
         shutil.rmtree(tmp, ignore_errors=True)
+        # a memmap write into a full disk dies of SIGBUS with no message: refuse it up front instead
+        check_free_space(self.root, td.bytes(), what=f"write episode {episode}")
         # copy_existing: an episode read from another dataset (DemoDataset.episode) is memmap-backed already
-        td.memmap(tmp, copy_existing=True)
-        os.replace(tmp, final)
+        try:
+            td.memmap(tmp, copy_existing=True)
+            os.replace(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)  # nothing half-written stays behind
+            raise
         success = None
         for key in ((keys.NEXT, keys.SUCCESS), keys.SUCCESS):
             if key in td.keys(True):
@@ -410,6 +420,9 @@ class DemoWriter:
             raise ValueError(f"{self.root}: no episode was written; add at least one before close()")
         if any(e.get("chunk") for e in episodes):
             self._consolidate()
+        # per-leaf checksums of the final storage, for verify() (open and sampling never hash)
+        self._meta["checksums"] = {"algorithm": CHECKSUM_ALGORITHM,
+                                   "leaves": storage_checksums(self.root / STORAGE_DIR, self._meta["schema"])}
         self._meta.update(extra)
         self._meta["complete"] = True
         self._meta["closed"] = _now()
@@ -429,24 +442,38 @@ class DemoWriter:
                 if not e.get("chunk"):
                     sources.append(old_td[offset: offset + e["length"]])
                     offset += e["length"]
+        schema = self._meta["schema"]
+        if old.is_dir():
+            check_leaves(old, schema, sum(e["length"] for e in episodes if not e.get("chunk")))
         for e in episodes:
             if e.get("chunk"):
-                sources.append(TensorDict.load_memmap(self._chunk_dir(e["episode"])))
+                # a chunk is copied only after the same check open() makes: a missing or short leaf file would
+                # otherwise be copied as zeros into a dataset marked complete
+                chunk = self._chunk_dir(e["episode"])
+                check_leaves(chunk, schema, e["length"], what=f"episode {e['episode']} of")
+                src = TensorDict.load_memmap(chunk)
+                check_loaded(src, schema, what=f"episode {e['episode']} of", directory=self.root)
+                sources.append(src)
         tmp = self.root / f".{STORAGE_DIR}.tmp-{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
+        check_free_space(self.root, sum(leaf_nbytes(spec, N) for spec in schema.values()), what="consolidate")
         first = sources[0]
-        out = TensorDict(batch_size=[N])
-        out.memmap_(tmp)
-        for key, value in first.items(include_nested=True, leaves_only=True):
-            out.make_memmap(key, (N,) + tuple(value.shape[1:]), dtype=value.dtype)
         from torchrl_skills.utils import progress
 
-        offset = 0
-        for src in progress(sources, desc="consolidating demos", disable=True if len(sources) < 100 else None):
-            T = src.batch_size[0]
-            out[offset: offset + T] = src
-            offset += T
-        del out, sources
+        try:
+            out = TensorDict(batch_size=[N])
+            out.memmap_(tmp)
+            for key, value in first.items(include_nested=True, leaves_only=True):
+                out.make_memmap(key, (N,) + tuple(value.shape[1:]), dtype=value.dtype)
+            offset = 0
+            for src in progress(sources, desc="consolidating demos", disable=True if len(sources) < 100 else None):
+                T = src.batch_size[0]
+                out[offset: offset + T] = src
+                offset += T
+            del out, sources
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         # swap: storage.tmp -> storage (the old one, if any, is removed only after the new one is complete)
         if old.is_dir():
             trash = self.root / f".{STORAGE_DIR}.old-{os.getpid()}"

@@ -7,6 +7,14 @@ run ``B`` episodes per call to :meth:`~torchrl.envs.EnvBase.rollout`, which stop
 Recurrent policies (the skill actor, the BC LSTM) need their env to carry ``InitTracker()`` and the policy's
 ``make_tensordict_primer()`` transforms, exactly as for any TorchRL recurrent policy; this module only rolls out.
 
+**Faults stay in their episode.** An exception raised by the policy (``policy_error``) or the simulator
+(``sim_error``), a NaN / inf action (``nan_action``, caught before it reaches the simulator) or observation
+(``nan_observation``) ends that episode as a failure with its reason in :attr:`RolloutResult.failure`; the
+episodes already finished are kept and the evaluation goes on (with a fresh env from ``make_env`` after a
+simulator error, when given). ``max_consecutive_faults`` faults in a row abort it with
+:class:`EvaluationAborted`, which carries the partial result. The next episode starts from a reset, so a recurrent
+policy's state is not carried over.
+
 Frames can be kept for videos: pass ``record_key`` (``"pixels"``, ``keys.IMAGE``, ...) and write them with
 :func:`write_gif` or :func:`write_png_strip` (imageio; mp4 needs FFmpeg libraries this machine lacks).
 
@@ -39,7 +47,7 @@ from tensordict.nn import InteractionType, set_interaction_type
 
 from torchrl_skills import keys
 
-__all__ = ["RolloutResult", "rollout_episodes", "frames_to_uint8_hwc", "write_gif", "write_png_strip"]
+__all__ = ["RolloutResult", "EvaluationAborted", "FAULT_REASONS", "rollout_episodes", "frames_to_uint8_hwc", "write_gif", "write_png_strip"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +64,19 @@ class RolloutResult:
     frames: list = field(default_factory=list)
     #: The raw rollout tensordicts, one per episode, when ``keep_data=True``.
     data: list = field(default_factory=list)
+    #: Per episode: ``None`` when it ran to its end, else the fault that ended it (one of :data:`FAULT_REASONS`).
+    failure: list = field(default_factory=list)
+    #: Per episode: the fault's message (``""`` when none).
+    failure_message: list = field(default_factory=list)
+
+    @property
+    def faults(self) -> dict:
+        """``{reason: count}`` of the episodes a fault ended."""
+        out: dict = {}
+        for r in self.failure:
+            if r is not None:
+                out[r] = out.get(r, 0) + 1
+        return out
 
     @property
     def success_rate(self) -> float:
@@ -68,8 +89,62 @@ class RolloutResult:
         return float(self.length.float().mean()) if self.length.numel() else math.nan
 
     def as_dict(self) -> dict:
-        """``{"success_rate", "mean_length", "num_episodes"}``."""
-        return {"success_rate": self.success_rate, "mean_length": self.mean_length, "num_episodes": int(self.success.numel())}
+        """``{"success_rate", "mean_length", "num_episodes", "faults"}``."""
+        return {"success_rate": self.success_rate, "mean_length": self.mean_length,
+                "num_episodes": int(self.success.numel()), "faults": self.faults}
+
+
+#: Why a fault ended an episode.
+FAULT_REASONS = ("policy_error", "sim_error", "nan_action", "nan_observation")
+
+
+class EvaluationAborted(RuntimeError):
+    """Too many faults in a row; ``.result`` holds the episodes run so far (faults included)."""
+
+    def __init__(self, message: str, result: "RolloutResult"):
+        super().__init__(message)
+        self.result = result
+
+
+class _EpisodeFault(Exception):
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def _nonfinite_leaf(td: TensorDictBase):
+    for key, value in td.items(include_nested=True, leaves_only=True):
+        if key == "next" or (isinstance(key, tuple) and key[0] == "next"):
+            continue
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not torch.isfinite(value).all():
+            return key
+    return None
+
+
+class _GuardedPolicy(torch.nn.Module):
+    """Calls the policy, turning its faults and non-finite inputs / actions into :class:`_EpisodeFault`.
+
+    A module, so that ``env.rollout`` still finds the policy's parameters (and device) through it.
+    """
+
+    def __init__(self, policy, action_key=keys.ACTION):
+        super().__init__()
+        self.policy, self.action_key, self.steps = policy, action_key, 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        td = tensordict
+        bad = _nonfinite_leaf(td)
+        if bad is not None:
+            raise _EpisodeFault("nan_observation", f"non-finite {bad!r} at step {self.steps}")
+        try:
+            out = self.policy(td)
+        except Exception as err:  # noqa: BLE001 - any policy failure ends only its episode
+            raise _EpisodeFault("policy_error", f"{type(err).__name__}: {err}") from err
+        action = out.get(self.action_key, None)
+        if isinstance(action, torch.Tensor) and action.is_floating_point() and not torch.isfinite(action).all():
+            raise _EpisodeFault("nan_action", f"non-finite action at step {self.steps} (not sent to the simulator)")
+        self.steps += 1
+        return out
 
 
 def _flag(td: TensorDictBase, key, shape) -> torch.Tensor:
@@ -96,6 +171,8 @@ def rollout_episodes(
     success_key=keys.SUCCESS,
     keep_data: bool = False,
     progress_bar: bool = False,
+    make_env: Callable[[], object] | None = None,
+    max_consecutive_faults: int = 5,
 ) -> RolloutResult:
     """Run ``num_episodes`` closed-loop episodes of ``policy`` in ``env``.
 
@@ -112,12 +189,16 @@ def rollout_episodes(
         success_key: the success flag; an env without it only ever reports failures.
         keep_data: also keep each episode's tensordict (trimmed at its first done).
         progress_bar: show a progress bar over rounds.
+        make_env: builds a fresh env after a simulator error (the broken one is not used again; the ones built here
+            are closed at the end). ``None``: keep the env (its next reset may recover it).
+        max_consecutive_faults: abort after this many faulty rounds in a row.
 
     Returns:
-        :class:`RolloutResult`.
+        :class:`RolloutResult` (a faulty episode: failure, length = the steps it ran, no frames / data: ``None``).
 
     Raises:
         ValueError: ``num_episodes`` or ``max_steps`` < 1, or an env with more than one batch dimension.
+        EvaluationAborted: ``max_consecutive_faults`` faults in a row; ``.result`` has the episodes so far.
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -133,20 +214,57 @@ def rollout_episodes(
     was_training = getattr(policy, "training", None)
     if isinstance(policy, torch.nn.Module):
         policy.eval()
-    successes, lengths, frames, data = [], [], [], []
+    successes, lengths, frames, data, failure, messages = [], [], [], [], [], []
     interaction = InteractionType.DETERMINISTIC if deterministic else InteractionType.RANDOM
     from torchrl_skills.utils.run import progress
 
+    def result() -> RolloutResult:
+        n = num_episodes
+        return RolloutResult(success=torch.tensor(successes[:n], dtype=torch.bool),
+                             length=torch.tensor(lengths[:n], dtype=torch.int64), frames=frames[:n], data=data[:n],
+                             failure=failure[:n], failure_message=messages[:n])
+
+    built, consecutive = [], 0
+    guard = _GuardedPolicy(policy) if policy is not None else None
     try:
         with torch.no_grad(), set_interaction_type(interaction):
-            for _ in progress(range(rounds), desc="rollouts", disable=None if progress_bar else True):
-                td = env.rollout(
-                    max_steps,
-                    policy,
-                    break_when_any_done=not batch,
-                    break_when_all_done=bool(batch),
-                    auto_cast_to_device=True,
-                )
+            for r in progress(range(rounds), desc="rollouts", disable=None if progress_bar else True):
+                if guard is not None:
+                    guard.steps = 0
+                try:
+                    td = env.rollout(
+                        max_steps,
+                        guard,
+                        break_when_any_done=not batch,
+                        break_when_all_done=bool(batch),
+                        auto_cast_to_device=True,
+                    )
+                except Exception as err:  # noqa: BLE001 - a fault ends this round's episodes only
+                    reason = err.reason if isinstance(err, _EpisodeFault) else "sim_error"
+                    message = str(err) if isinstance(err, _EpisodeFault) else f"{type(err).__name__}: {err}"
+                    steps = guard.steps if guard is not None else 0
+                    for _b in range(width):
+                        successes.append(False)
+                        lengths.append(steps)
+                        failure.append(reason)
+                        messages.append(message)
+                        if record_key is not None:
+                            frames.append(None)
+                        if keep_data:
+                            data.append(None)
+                    consecutive += 1
+                    log.warning("rollout round %d: %s (%s); the episode counts as a failure", r, reason, message)
+                    if consecutive >= max_consecutive_faults:
+                        raise EvaluationAborted(
+                            f"evaluation aborted after {consecutive} faulty rounds in a row ({len(successes)} episodes "
+                            f"run; faults {result().faults}); last: {reason}: {message}", result()) from err
+                    if reason == "sim_error" and make_env is not None:
+                        env = make_env()
+                        built.append(env)
+                        if seed is not None:
+                            env.set_seed(seed + 7919 * len(built))
+                    continue
+                consecutive = 0
                 if not batch:
                     td = td.unsqueeze(0)
                 shape = td.shape  # [B, T]
@@ -161,16 +279,21 @@ def rollout_episodes(
                         frames.append(frames_to_uint8_hwc(td[b, :length].get(record_key)))
                     if keep_data:
                         data.append(td[b, :length].clone())
+                    failure.append(None)
+                    messages.append("")
     finally:
         if isinstance(policy, torch.nn.Module) and was_training:
             policy.train()
-    n = num_episodes
-    return RolloutResult(
-        success=torch.tensor(successes[:n], dtype=torch.bool),
-        length=torch.tensor(lengths[:n], dtype=torch.int64),
-        frames=frames[:n],
-        data=data[:n],
-    )
+        for e in built:
+            try:
+                e.close()
+            except Exception:  # noqa: BLE001 - a broken env may not close cleanly
+                pass
+    out = result()
+    if out.faults:
+        log.warning("evaluation: %d of %d episodes ended by a fault: %s", sum(out.faults.values()), num_episodes,
+                    out.faults)
+    return out
 
 
 def frames_to_uint8_hwc(frames) -> np.ndarray:

@@ -11,15 +11,54 @@ Examples:
 """
 from __future__ import annotations
 
+import logging
 import os
+import pickle
 import random
+import zipfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import torch
 
-__all__ = ["save_checkpoint", "load_checkpoint", "latest_checkpoint", "get_rng_state", "set_rng_state"]
+__all__ = ["save_checkpoint", "load_checkpoint", "latest_checkpoint", "resume_checkpoint", "get_rng_state",
+           "set_rng_state", "CorruptCheckpointError", "check_device"]
+
+log = logging.getLogger(__name__)
+
+
+class CorruptCheckpointError(ValueError):
+    """A checkpoint file that cannot be read (truncated, overwritten, not a torch file)."""
+
+
+def check_device(device: str | torch.device, field: str = "device") -> torch.device:
+    """``torch.device(device)``, refused with a one-line reason when this machine cannot use it.
+
+    Raises:
+        ValueError: an unknown device string, or a CUDA / MPS device on a machine without one.
+
+    Examples:
+        >>> check_device("cpu")
+        device(type='cpu')
+        >>> check_device("gpu")
+        Traceback (most recent call last):
+        ...
+        ValueError: device='gpu' is not a torch device (expected cpu, cuda, cuda:N, mps)
+    """
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"{field}={device!r} is not a torch device (expected cpu, cuda, cuda:N, mps)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{field}={device!r} but this machine has no usable CUDA device "
+                             f"(torch {torch.__version__}, cuda available: False); pass {field}=cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{field}={device!r} but this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise ValueError(f"{field}={device!r} but MPS is not available here; pass {field}=cpu")
+    return dev
 
 
 def get_rng_state() -> dict:
@@ -80,16 +119,25 @@ def load_checkpoint(
 
     Raises:
         FileNotFoundError: no file at ``path``.
+        CorruptCheckpointError: the file cannot be read.
         KeyError: a module or optimizer name that the checkpoint does not hold.
+        ValueError: a module whose parameters do not fit the checkpoint's (another architecture).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    payload = torch.load(path, map_location=map_location, weights_only=False)
+    payload = read_checkpoint(path, map_location=map_location)
     for name, mod in (modules or {}).items():
         if name not in payload["modules"]:
             raise KeyError(f"{path}: no module {name!r} in checkpoint (found: {sorted(payload['modules'])})")
-        mod.load_state_dict(payload["modules"][name])
+        try:
+            mod.load_state_dict(payload["modules"][name])
+        except RuntimeError as err:  # size mismatch / missing keys: the model was built from another config
+            first = str(err).strip().splitlines()
+            detail = "; ".join(line.strip() for line in first[1:4]) or first[0]
+            raise ValueError(f"{path}: module {name!r} does not fit this checkpoint (the architecture changed since "
+                             f"it was written?): {detail}. Use the config it was trained with, another run_dir, "
+                             "or log.fresh=true to start over") from err
     for name, opt in (optimizers or {}).items():
         if name not in payload["optimizers"]:
             raise KeyError(f"{path}: no optimizer {name!r} in checkpoint (found: {sorted(payload['optimizers'])})")
@@ -97,6 +145,43 @@ def load_checkpoint(
     if restore_rng:
         set_rng_state(payload["rng"])
     return payload
+
+
+def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
+    """``torch.load`` of a checkpoint; a file that cannot be read raises :class:`CorruptCheckpointError`."""
+    path = Path(path)
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=False)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as err:
+        raise CorruptCheckpointError(f"{path}: corrupt checkpoint, cannot be read ({type(err).__name__}: "
+                                     f"{str(err).splitlines()[0] if str(err) else ''}); delete it to resume from "
+                                     "the previous one, or start over with log.fresh=true") from err
+    if not isinstance(payload, dict) or "modules" not in payload:
+        raise CorruptCheckpointError(f"{path}: not a torchrl_skills checkpoint (no 'modules' entry)")
+    return payload
+
+
+def resume_checkpoint(
+    directory: str | os.PathLike,
+    modules: Mapping[str, torch.nn.Module],
+    optimizers: Mapping[str, torch.optim.Optimizer] | None = None,
+    pattern: str = "ckpt_*.pt",
+) -> tuple[Path | None, dict | None]:
+    """Load the newest readable checkpoint of ``directory``: a corrupt one is skipped with a warning.
+
+    Returns:
+        ``(path, payload)``, or ``(None, None)`` when there is none (or none readable).
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return None, None
+    found = sorted(directory.glob(pattern), key=lambda p: (len(p.stem), p.stem))
+    for path in reversed(found):
+        try:
+            return path, load_checkpoint(path, modules, optimizers)
+        except CorruptCheckpointError as err:
+            log.warning("%s; falling back to the previous checkpoint", err)
+    return None, None
 
 
 def latest_checkpoint(directory: str | os.PathLike, pattern: str = "ckpt_*.pt") -> Path | None:

@@ -35,7 +35,8 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_skills import keys
-from torchrl_skills.utils.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from torchrl_skills.utils.checkpoint import (check_device, latest_checkpoint, load_checkpoint, read_checkpoint,
+                                            resume_checkpoint, save_checkpoint)
 from torchrl_skills.utils.config import config_to_dict, save_config
 from torchrl_skills.utils.run import NullLogger, progress, seed_everything
 
@@ -133,9 +134,8 @@ def fit(
     params = [p for group in optimizer.param_groups for p in group["params"]]
     history: list[dict] = []
     start = 0
-    last = latest_checkpoint(ckpt_dir) if resume else None
+    last, state = resume_checkpoint(ckpt_dir, modules, {"optimizer": optimizer}) if resume else (None, None)
     if last is not None:
-        state = load_checkpoint(last, modules, {"optimizer": optimizer})
         start = int(state["epoch"])
         history = list(state.get("history", []))
         log.info("%s: resumed from %s (epoch %d of %d)", desc, last, start, epochs)
@@ -551,12 +551,31 @@ def start_run(cfg, *, optim: OptimConfig | None = None, run_dir: str | os.PathLi
 
         log.warning("log.fresh=true: deleting the checkpoints of %s and starting over", run_dir)
         shutil.rmtree(run_dir / "checkpoints")
+    check_config_devices(cfg)
     check_rerun_config(cfg, run_dir)
     if optim.num_threads:
         torch.set_num_threads(optim.num_threads)
     seed_everything(optim.seed)
     save_config(cfg, run_dir / "config.json")
     return run_dir
+
+
+def check_config_devices(cfg, prefix: str = "") -> None:
+    """Refuse, in one line, a config whose ``device`` fields (at any depth) this machine cannot use.
+
+    Raises:
+        ValueError: e.g. ``optim.device='cuda'`` on a machine without CUDA.
+    """
+    import dataclasses
+
+    if not dataclasses.is_dataclass(cfg):
+        return
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name == "device" and isinstance(value, str):
+            check_device(value, prefix + f.name)
+        elif dataclasses.is_dataclass(value):
+            check_config_devices(value, f"{prefix}{f.name}.")
 
 
 #: config fields a rerun may change without starting over: where and how it logs, threads, and (upwards only)
@@ -663,7 +682,7 @@ def load_model_checkpoint(path: str | os.PathLike, kind: str, build_fn: Callable
         ValueError: the checkpoint is of another kind or holds no ``model_config``.
     """
     ckpt = resolve_checkpoint(path, epoch)
-    payload = torch.load(ckpt, map_location=device, weights_only=False)
+    payload = read_checkpoint(ckpt, map_location=device)
     if payload.get("kind") != kind or "model_config" not in payload:
         raise ValueError(f"{ckpt} is not a {recipe or kind} checkpoint (kind={payload.get('kind')!r})")
     model = build_fn(payload["model_config"]).to(device)

@@ -1,0 +1,206 @@
+"""Integrity checks of demo datasets: every leaf against the metadata, per-leaf checksums, free disk space.
+
+A dataset's ``metadata.json`` lists the schema (every leaf's per-step shape and dtype) and the episode table. The
+on-disk leaves are ``<dir>/<key path>.memmap`` files written by :meth:`tensordict.TensorDict.memmap`. Three
+failure modes of the memmap format are silent unless checked *before* loading:
+
+* a deleted leaf file: ``TensorDict.load_memmap`` drops the key without a word;
+* a truncated leaf: ``load_memmap`` re-extends the file with zeros, so the missing data reads as zeros;
+* edited episode lengths: the episodes no longer line up with the stored ``episode`` column.
+
+:func:`check_leaves` (sizes, before loading) and :func:`check_loaded` (keys, dtypes, shapes, episode alignment,
+after loading) catch them; :meth:`~torchrl_skills.data.DemoDataset.open` and the writer's consolidation call both.
+Silent *content* corruption (flipped bytes) is found by :func:`verify`, which compares the per-leaf checksums that
+:meth:`~torchrl_skills.data.DemoWriter.close` stores (xxh3-64: about 9 GB/s here, against 1 GB/s for sha256;
+``benchmarks/bench_checksums.py`` measures it). Opening and sampling never hash.
+
+Examples:
+    >>> import tempfile
+    >>> from torchrl_skills.testing import make_dataset
+    >>> ds = make_dataset(tempfile.mkdtemp() + "/demos", num_episodes=3)
+    >>> report = verify(ds.root)
+    >>> report["ok"], report["leaves"] == len(ds.metadata["schema"])
+    (True, True)
+"""
+from __future__ import annotations
+
+import errno
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+
+import torch
+
+__all__ = ["leaf_path", "leaf_nbytes", "check_leaves", "check_loaded", "checksum_file", "storage_checksums",
+           "verify", "check_free_space", "CHECKSUM_ALGORITHM"]
+
+#: the hash of the per-leaf checksums (metadata ``checksums``)
+CHECKSUM_ALGORITHM = "xxh3_64"
+_READ = 64 << 20
+
+
+def leaf_path(directory: str | os.PathLike, key: str) -> Path:
+    """The memmap file of leaf ``key`` ("next.observation.state") under a TensorDict memmap ``directory``."""
+    *parents, name = key.split(".")
+    return Path(directory).joinpath(*parents, name + ".memmap")
+
+
+def _dtype(name: str) -> torch.dtype:
+    dtype = getattr(torch, name, None)
+    if not isinstance(dtype, torch.dtype):
+        raise ValueError(f"unknown dtype {name!r} in the dataset schema")
+    return dtype
+
+
+def leaf_nbytes(spec: dict, num_steps: int) -> int:
+    """Bytes of a leaf of schema entry ``spec`` ({"shape": [...], "dtype": "float32"}) over ``num_steps`` steps."""
+    itemsize = torch.empty((), dtype=_dtype(spec["dtype"])).element_size()
+    return int(num_steps) * math.prod(spec["shape"]) * itemsize
+
+
+def check_leaves(directory: str | os.PathLike, schema: dict, num_steps: int, *, what: str = "dataset") -> None:
+    """Check that every leaf of ``schema`` is on disk under ``directory`` with the bytes of ``num_steps`` steps.
+
+    Call it *before* ``TensorDict.load_memmap``, which would re-extend a short file with zeros.
+
+    Raises:
+        ValueError: a missing leaf file, or one whose size is not the schema's (names the file, both sizes and the fix).
+    """
+    directory = Path(directory)
+    for key, spec in schema.items():
+        path = leaf_path(directory, key)
+        expected = leaf_nbytes(spec, num_steps)
+        if not path.is_file():
+            raise ValueError(
+                f"{what} {directory}: leaf {key!r} is missing ({path} not found; the metadata's schema lists it with "
+                f"shape {spec['shape']} {spec['dtype']} for {num_steps} steps). The data is incomplete: restore the "
+                "file from a backup or rebuild the dataset"
+            )
+        size = path.stat().st_size
+        if size != expected:
+            state = "truncated" if size < expected else "longer than the schema says"
+            raise ValueError(
+                f"{what} {directory}: leaf {key!r} is {state}: {path} holds {size} bytes, expected {expected} "
+                f"({num_steps} steps x {spec['shape']} {spec['dtype']}). Restore the file from a backup or rebuild "
+                "the dataset"
+            )
+
+
+def check_loaded(td, schema: dict, *, what: str = "dataset", directory=None, episodes: list | None = None) -> None:
+    """Check a loaded memmap TensorDict against ``schema`` (keys, dtypes, shapes) and, given ``episodes``, that
+    the stored ``episode`` column lines up with the episode table's lengths.
+
+    Raises:
+        ValueError: the first mismatch, named.
+    """
+    from torchrl_skills import keys
+    from torchrl_skills.data.writer import _key_str
+
+    where = f"{what} {directory}" if directory is not None else what
+    found = {_key_str(k): v for k, v in td.items(include_nested=True, leaves_only=True)}
+    missing, extra = sorted(set(schema) - set(found)), sorted(set(found) - set(schema))
+    if missing or extra:
+        raise ValueError(f"{where}: leaves differ from the metadata's schema: missing {missing}, unexpected {extra}")
+    for key, spec in schema.items():
+        v = found[key]
+        if list(v.shape[1:]) != list(spec["shape"]) or str(v.dtype).replace("torch.", "") != spec["dtype"]:
+            raise ValueError(f"{where}: leaf {key!r} is {list(v.shape[1:])} {v.dtype}; the schema says "
+                             f"{spec['shape']} {spec['dtype']}")
+    if episodes is not None and _key_str(keys.EPISODE) in found:
+        lengths = torch.tensor([e["length"] for e in episodes], dtype=torch.int64)
+        ids = torch.tensor([e["episode"] for e in episodes], dtype=torch.int64)
+        if int(lengths.sum()) != td.batch_size[0]:
+            raise ValueError(f"{where}: the episode table's lengths sum to {int(lengths.sum())} steps, the storage "
+                             f"holds {td.batch_size[0]}; the metadata was edited or the data is corrupted")
+        stored = torch.as_tensor(found[_key_str(keys.EPISODE)]).reshape(-1)
+        expected = torch.repeat_interleave(ids, lengths)
+        bad = (stored != expected).nonzero()
+        if bad.numel():
+            step = int(bad[0])
+            raise ValueError(
+                f"{where}: step {step} belongs to episode {int(stored[step])} but the episode table puts it in "
+                f"episode {int(expected[step])}: the episode lengths in metadata.json do not match the data "
+                "(edited metadata?); restore metadata.json or rebuild the dataset"
+            )
+
+
+def checksum_file(path: str | os.PathLike) -> str:
+    """The xxh3-64 hex digest of a file, read in 64 MB blocks."""
+    import xxhash
+
+    h = xxhash.xxh3_64()
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(_READ)
+            if not block:
+                break
+            h.update(block)
+    return h.hexdigest()
+
+
+def storage_checksums(directory: str | os.PathLike, schema: dict) -> dict:
+    """``{leaf key: digest}`` of every schema leaf under ``directory``."""
+    return {key: checksum_file(leaf_path(directory, key)) for key in sorted(schema)}
+
+
+def verify(root: str | os.PathLike) -> dict:
+    """Check a complete dataset in full: structure (as ``open`` does) and every leaf's checksum.
+
+    Returns:
+        ``{"ok": True, "root", "leaves", "bytes", "seconds", "checksums": "checked" | "absent"}``; datasets written
+        before checksums existed report ``"absent"`` and get the structural checks only.
+
+    Raises:
+        ValueError: an incomplete dataset, a structural mismatch, or a leaf whose checksum differs (named).
+        FileNotFoundError: no dataset at ``root``.
+    """
+    from torchrl_skills.data.dataset import DemoDataset
+    from torchrl_skills.data.writer import STORAGE_DIR
+
+    t0 = time.perf_counter()
+    ds = DemoDataset.open(root)  # runs check_leaves / check_loaded
+    meta = ds.metadata
+    schema = meta["schema"]
+    storage = Path(root) / STORAGE_DIR
+    nbytes = sum(leaf_path(storage, k).stat().st_size for k in schema)
+    stored = meta.get("checksums")
+    status = "absent"
+    if stored:
+        if stored.get("algorithm") != CHECKSUM_ALGORITHM:
+            raise ValueError(f"{root}: checksums use {stored.get('algorithm')!r}; this library checks "
+                             f"{CHECKSUM_ALGORITHM!r}")
+        for key in sorted(schema):
+            want = stored["leaves"].get(key)
+            got = checksum_file(leaf_path(storage, key))
+            if want != got:
+                raise ValueError(
+                    f"{root}: leaf {key!r} ({leaf_path(storage, key)}) has checksum {got}, the metadata records "
+                    f"{want}: its content changed after the dataset was written. Restore it from a backup or "
+                    "rebuild the dataset"
+                )
+        status = "checked"
+    return {"ok": True, "root": str(root), "leaves": len(schema), "bytes": nbytes, "episodes": ds.num_episodes,
+            "steps": ds.num_steps, "checksums": status, "seconds": time.perf_counter() - t0}
+
+
+def check_free_space(directory: str | os.PathLike, nbytes: int, *, what: str = "write") -> None:
+    """Refuse to start a write of ``nbytes`` into ``directory`` without room for it (plus 1 %, at least 16 MB).
+
+    A memmap write that runs out of disk dies with SIGBUS and no message; checking first turns that into an
+    exception.
+
+    Raises:
+        OSError: ``errno.ENOSPC``, naming the directory, the bytes needed and the bytes free.
+    """
+    directory = Path(directory)
+    probe = directory
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    need = int(nbytes) + max(16 << 20, int(nbytes) // 100)
+    if free < need:
+        raise OSError(errno.ENOSPC,
+                      f"not enough disk space to {what} in {directory}: needs {need / 1e6:.1f} MB, "
+                      f"{free / 1e6:.1f} MB free; free some space or choose another directory")
