@@ -40,6 +40,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -371,6 +372,9 @@ def collect_dataset(
     from .experts import make_expert
 
     root = Path(root)
+    # a collection that fails before its first episode (a typo'd robot or camera) leaves nothing behind, so that
+    # the corrected rerun starts clean
+    fresh_root = not root.exists() or (root.is_dir() and not any(root.iterdir()))
     check_object_state_layout(object_state_layout)
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
@@ -518,6 +522,10 @@ def collect_dataset(
                 steps_total += sum(res.lengths)
             finally:
                 env.close()
+    except BaseException:
+        if fresh_root and writer.num_episodes == 0:
+            shutil.rmtree(root, ignore_errors=True)
+        raise
     finally:
         bar.close()
     wall = time.perf_counter() - t0

@@ -702,6 +702,9 @@ class MetaWorldWrapper(FastStepMixin, _EnvWrapper):
 
     # ------------------------------------------------------------------ reset / step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if self.__dict__.get("is_closed", False):
+            raise RuntimeError(f"{type(self).__name__}({getattr(self, 'task', None) or getattr(self, 'env_name', '')!r}) is "
+                               "closed; build a new env to reset it")
         if self._tasks is not None:
             self.task = self._tasks[int(self._task_rng.integers(len(self._tasks)))]
             self._env.set_task(self.task)

@@ -520,6 +520,9 @@ class RobosuiteWrapper(FastStepMixin, _EnvWrapper):
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if self.__dict__.get("is_closed", False):
+            raise RuntimeError(f"{type(self).__name__}({getattr(self, 'task', None) or getattr(self, 'env_name', '')!r}) is "
+                               "closed; build a new env to reset it")
         obs = self._env.reset()
         rerender = self._guard(self._env)  # a hard reset rebuilt the sim and its render context
         rerender = self._apply_shifts() or rerender

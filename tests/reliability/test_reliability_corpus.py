@@ -844,6 +844,75 @@ def cli_disk_full_is_one_line(tmp_path, capsys, monkeypatch):
     assert rc == 2 and len(err) == 1 and "not enough disk space" in err[0]
 
 
+# ------------------------------------------------------------------------------------------------ envs
+@case
+def reset_of_a_closed_robosuite_env(tmp_path):
+    from torchrl_skills.envs import RobosuiteEnv
+
+    env = RobosuiteEnv("Lift", "Panda", cameras=(), seed=0)
+    env.close()
+    with pytest.raises(RuntimeError, match=r"RobosuiteEnv\('Lift'\) is closed; build a new env"):
+        env.reset()
+
+
+@case
+def typo_robot_leaves_no_dataset(tmp_path):
+    from torchrl_skills.envs.collect import collect_dataset
+
+    with pytest.raises(Exception, match="Pandaa"):
+        collect_dataset(tmp_path / "demos", ["robosuite/Lift"], 1, robot="Pandaa", cameras=(), progress=False)
+    assert not (tmp_path / "demos").exists()  # the corrected rerun starts clean
+    out = collect_dataset(tmp_path / "demos", ["robosuite/Lift"], 1, robot="Panda", cameras=(), progress=False,
+                          horizon=5, success_only=False)
+    assert DemoDataset.open(out["root"] if "root" in out else tmp_path / "demos").num_episodes == 1
+
+
+@case
+def import_overwrite_spares_a_user_directory(tmp_path):
+    p = _h5(tmp_path)
+    (tmp_path / "imported").mkdir()
+    (tmp_path / "imported" / "thesis.tex").write_text("years of work")
+    with pytest.raises(ValueError, match="holds files but no demo dataset .* overwrite=True only replaces a dataset"):
+        _import(p, tmp_path, overwrite=True)
+    assert (tmp_path / "imported" / "thesis.tex").read_text() == "years of work"
+
+
+@case
+def import_overwrite_of_a_regular_file(tmp_path):
+    p = _h5(tmp_path)
+    (tmp_path / "imported").write_text("a file")
+    with pytest.raises(ValueError, match="is a file, not a demo dataset"):
+        _import(p, tmp_path, overwrite=True)
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["imported", "lift.hdf5"]  # no .old-<pid> left
+
+
+@case
+def import_overwrite_replaces_a_dataset(tmp_path):
+    p = _h5(tmp_path)
+    _import(p, tmp_path)
+    assert _import(p, tmp_path, overwrite=True).num_episodes == 2
+
+
+@case
+def exported_env_args_rebuild_the_robosuite_env(tmp_path):
+    import robosuite
+
+    from torchrl_skills.data import export_robomimic
+    from torchrl_skills.envs.collect import collect_dataset
+
+    collect_dataset(tmp_path / "demos", ["robosuite/Lift"], 1, cameras=(), progress=False, horizon=4,
+                    success_only=False)
+    out = export_robomimic(DemoDataset.open(tmp_path / "demos"), tmp_path / "lift.hdf5")
+    with h5py.File(out) as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+    assert env_args["env_name"] == "Lift" and env_args["env_kwargs"]["robots"] == ["Panda"]
+    env = robosuite.make(env_args["env_name"], **env_args["env_kwargs"])  # what robomimic's create_env does
+    try:
+        assert type(env).__name__ == "Lift" and env.robots[0].name == "Panda"
+    finally:
+        env.close()
+
+
 # ------------------------------------------------------------------------------------------------ the tests
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_case(name, tmp_path, request):

@@ -329,6 +329,13 @@ def _atomic_import(root: Path, overwrite: bool, build) -> DemoDataset:
     root = Path(root)
     if root.exists() and not overwrite:
         raise ValueError(f"{root}: already exists; pass overwrite=True to replace it or choose another root")
+    if root.exists():  # overwrite=True replaces a demo dataset, never a user's file or folder
+        if not root.is_dir():
+            raise ValueError(f"{root}: is a file, not a demo dataset; overwrite=True only replaces a dataset. "
+                             "Choose another root or remove the file yourself")
+        if not (root / "metadata.json").is_file() and any(root.iterdir()):
+            raise ValueError(f"{root}: holds files but no demo dataset (no metadata.json); overwrite=True only "
+                             "replaces a dataset. Choose another root or empty it yourself")
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = root.with_name(f".{root.name}.import-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -702,8 +709,7 @@ def export_robomimic(
     extras = [tuple(k.split(".")) for k, v in schema.items()
               if k.startswith(keys.OBSERVATION + ".") and tuple(k.split(".")) not in skip and v["dtype"] != "uint8"]
     if env_args is None:
-        env_args = meta.get("env_args") or {"env_name": meta.get("env", "unknown"), "type": 1,
-                                            "env_kwargs": meta.get("env_kwargs", {})}
+        env_args = meta.get("env_args") or robomimic_env_args(meta, ds.tasks)
     if masks is None:
         exported = set(ds.episode_ids)
         masks = {k: [e for e in v if e in exported] for k, v in (meta.get("masks") or {}).items()}
@@ -758,6 +764,49 @@ def export_robomimic(
             tmp.unlink()
         raise
     return path
+
+
+def robomimic_env_args(meta: Mapping[str, Any], tasks: Mapping[int, dict]) -> dict:
+    """robomimic's ``env_args`` for a dataset's metadata: what ``create_env_from_metadata`` rebuilds the env from.
+
+    For a robosuite dataset written by ``collect-demos`` (``metadata["env"]["suite"] == "robosuite"``):
+    ``env_name`` is the robosuite env class (a variation such as ``LiftHigh`` runs in ``Lift``; its name goes
+    to ``task_variation``), and ``env_kwargs`` hold the robots, the default composite controller
+    config, the cameras and image size, so ``robosuite.make(env_name, **env_kwargs)`` builds it. Other metadata
+    keeps ``metadata["env"]`` as the name.
+
+    Raises:
+        ValueError: a robosuite dataset of several tasks (robomimic's env_args describe one env).
+    """
+    env = meta.get("env")
+    if not (isinstance(env, Mapping) and env.get("suite") == "robosuite"):
+        name = env if isinstance(env, str) else "unknown"
+        return {"env_name": name, "type": 1, "env_kwargs": dict(meta.get("env_kwargs") or {})}
+    import robosuite
+
+    from torchrl_skills.envs.robosuite import robosuite_env_name
+
+    names = sorted({t["name"].split("/", 1)[-1] for t in tasks.values()})
+    if len(names) != 1:
+        raise ValueError(f"robomimic's env_args describe one env, but the dataset holds the tasks {names}: export one "
+                         "task at a time (export_robomimic(ds.filter(tasks=[name]), ...))")
+    robot = env.get("robot") or "Panda"
+    cameras = list(env.get("cameras") or [])
+    size = int(env.get("image_size") or 84)
+    try:
+        controller = robosuite.load_composite_controller_config(controller=None, robot=robot)
+    except Exception:  # noqa: BLE001 - older robosuite: let robosuite.make pick its default
+        controller = None
+    kwargs = {"robots": [robot], "has_renderer": False, "has_offscreen_renderer": bool(cameras),
+              "use_camera_obs": bool(cameras), "camera_names": cameras or ["agentview"], "camera_heights": size,
+              "camera_widths": size, "ignore_done": True, "reward_shaping": False, "control_freq": 20}
+    if controller is not None:
+        kwargs["controller_configs"] = controller
+    out = {"env_name": robosuite_env_name(names[0]), "type": 1, "env_version": robosuite.__version__,
+           "env_kwargs": kwargs}
+    if out["env_name"] != names[0]:
+        out["task_variation"] = names[0]
+    return out
 
 
 def _splits(layout: Sequence[tuple[str, int]]):
