@@ -152,7 +152,9 @@ def job_help(job: str, preset: str = "cpu") -> str:
         lines.append(f"    {name:{width}s} = {value}" + (f"\n    {'':{width}s}   {field_doc}" if field_doc else ""))
     example = next((r for r in rows if r[1] and isinstance(json.loads(r[1]), (int, float, str))
                     and not isinstance(json.loads(r[1]), bool)), None)
-    if example:
+    if getattr(module, "EXAMPLE", None):
+        lines += ["", f"example: torchrl-skills {job} {module.EXAMPLE}"]
+    elif example:
         lines += ["", f"example: torchrl-skills {job} --preset {preset} {example[0]}={json.loads(example[1])!s}"]
     return "\n".join(lines)
 

@@ -13,6 +13,9 @@ from dataclasses import dataclass, field
 
 __all__ = ["VerifyConfig", "PRESETS", "main"]
 
+#: the example of ``torchrl-skills verify --help``
+EXAMPLE = "runs/skills/demos runs/data/shift-cpu/metaworld/demos-0123abcd"
+
 
 @dataclass
 class VerifyConfig:
@@ -27,6 +30,7 @@ class VerifyConfig:
 
 
 def _default() -> VerifyConfig:
+    """No settings: the dataset directories come from the command line."""
     cfg = VerifyConfig.__new__(VerifyConfig)  # no paths yet: the command line gives them
     cfg.paths = []
     return cfg

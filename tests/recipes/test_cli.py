@@ -45,7 +45,10 @@ def test_every_job_help_lists_its_documented_fields(job, capsys):
         assert name in out and doc in out
     example = out.strip().splitlines()[-1]  # the printed example override must parse
     assert example.startswith(f"example: torchrl-skills {job}")
-    cli.make_config(job, example.split("--preset ")[1].split()[0], example.split()[-1:])
+    if "--preset " in example:
+        cli.make_config(job, example.split("--preset ")[1].split()[0], example.split()[-1:])
+    else:  # a job whose arguments are paths (verify)
+        assert getattr(module, "EXAMPLE", None) and example.endswith(module.EXAMPLE)
 
 
 def test_top_level_help_lists_jobs(capsys):
