@@ -11,8 +11,10 @@ failure modes of the memmap format are silent unless checked *before* loading:
 :func:`check_leaves` (sizes, before loading) and :func:`check_loaded` (keys, dtypes, shapes, episode alignment,
 after loading) catch them; :meth:`~torchrl_skills.data.DemoDataset.open` and the writer's consolidation call both.
 Silent *content* corruption (flipped bytes) is found by :func:`verify`, which compares the per-leaf checksums that
-:meth:`~torchrl_skills.data.DemoWriter.close` stores (xxh3-64: about 9 GB/s here, against 1 GB/s for sha256;
-``benchmarks/bench_checksums.py`` measures it). Opening and sampling never hash.
+:meth:`~torchrl_skills.data.DemoWriter.close` stores (xxh3-64). On a 1 GB dataset here
+(``benchmarks/bench_checksums.py``, files in the page cache, load average 3) xxh3 hashed 1.85 GB/s against 1.07
+for crc32 and 0.81 for sha256; ``verify()`` took 0.57 s and the checksums 11 % of ``close()`` (4.8 s).
+Opening (10 ms) and sampling never hash.
 
 Examples:
     >>> import tempfile
