@@ -913,6 +913,18 @@ def exported_env_args_rebuild_the_robosuite_env(tmp_path):
         env.close()
 
 
+@case
+def export_on_a_full_disk(tmp_path, monkeypatch):
+    from torchrl_skills.data import export_robomimic
+
+    ds = _ds(tmp_path)
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(integrity.shutil, "disk_usage", lambda p: usage._replace(free=1000))
+    with pytest.raises(OSError, match="not enough disk space to export 3 episodes to out.hdf5"):
+        export_robomimic(ds, tmp_path / "out.hdf5")
+    assert not list(tmp_path.glob("*.hdf5")) and not list(tmp_path.glob(".out.hdf5*"))
+
+
 # ------------------------------------------------------------------------------------------------ the tests
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_case(name, tmp_path, request):

@@ -715,6 +715,11 @@ def export_robomimic(
         masks = {k: [e for e in v if e in exported] for k, v in (meta.get("masks") or {}).items()}
     tasks = ds.tasks
     path.parent.mkdir(parents=True, exist_ok=True)
+    # HDF5 on a full disk can crash the process: refuse up front (images go out twice: obs and next_obs)
+    from torchrl_skills.data.integrity import check_free_space, leaf_nbytes
+
+    est = sum(leaf_nbytes(spec, ds.num_steps) * (2 if spec["dtype"] == "uint8" else 1) for spec in schema.values())
+    check_free_space(path.parent, est, what=f"export {ds.num_episodes} episodes to {path.name}")
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with h5py.File(tmp, "w") as f:
