@@ -13,6 +13,7 @@ the dataset marked incomplete; running the same command again resumes it. See ``
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional
@@ -76,8 +77,8 @@ class CollectDemosConfig:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.image_size < 8:
             raise ValueError(f"image_size must be >= 8, got {self.image_size}")
-        if self.noise < 0:
-            raise ValueError(f"noise must be >= 0 (a std), got {self.noise}")
+        if not math.isfinite(self.noise) or self.noise < 0:
+            raise ValueError(f"noise must be a finite std >= 0, got {self.noise}")
         if self.variation not in _VARIATIONS:
             raise ValueError(f"variation must be one of {_VARIATIONS}, got {self.variation!r}")
         if self.max_attempts is not None and self.max_attempts < 1:

@@ -925,6 +925,21 @@ def export_on_a_full_disk(tmp_path, monkeypatch):
     assert not list(tmp_path.glob("*.hdf5")) and not list(tmp_path.glob(".out.hdf5*"))
 
 
+@case
+def nan_expert_noise(tmp_path):
+    from torchrl_skills.recipes import collect_demos
+
+    with pytest.raises(ValueError, match="noise must be a finite std >= 0, got nan"):
+        collect_demos.CollectDemosConfig(noise=float("nan"))
+
+
+@case
+def cli_inf_noise_is_one_line_and_leaves_nothing(tmp_path, capsys):
+    with pytest.raises(SystemExit) as err:
+        _cli(["collect-demos", "--preset", "smoke", "noise=inf", f"out_dir={tmp_path / 'demos'}"], capsys)
+    assert err.value.code == 2 and not (tmp_path / "demos").exists()
+
+
 # ------------------------------------------------------------------------------------------------ the tests
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_case(name, tmp_path, request):
