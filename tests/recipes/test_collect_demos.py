@@ -85,7 +85,7 @@ def test_config_validation(tmp_path):
     cfg = collect_demos.smoke()
     with pytest.raises(ValueError, match="variation must be one of"):
         apply_overrides(cfg, ["variation=wild"])
-    with pytest.raises(ValueError, match="noise must be >= 0"):
+    with pytest.raises(ValueError, match="noise must be a finite std >= 0"):
         apply_overrides(collect_demos.smoke(), ["noise=-1"])
     cfg = apply_overrides(collect_demos.smoke(), ["tasks=[robosuite/Lift,robosuite/Stack]", "variation=diverse"])
     assert cfg.tasks == ["robosuite/Lift", "robosuite/Stack"]
