@@ -58,12 +58,46 @@ def available_jobs() -> list[str]:
     return out
 
 
+#: The one vocabulary every job accepts (a job's own field names work too): what each job calls these concepts.
+#: A name that maps to several fields sets all of them.
+COMMON_ALIASES = {
+    "skills-pipeline": {"log.run_dir": "run_dir", "log.backend": "log_backend",
+                        "optim.num_threads": ("pretrain.num_threads", "finetune.num_threads",
+                                              "prise_pretrain.num_threads", "prise_finetune.num_threads")},
+    "study-shift": {"log.run_dir": "run_dir", "log.backend": "logger", "optim.num_threads": "threads"},
+    "collect-demos": {"log.backend": "logger"},
+}
+
+
+def resolve_aliases(job: str, overrides) -> list[str]:
+    """``key=value`` overrides with the common vocabulary (``log.run_dir``, ``log.backend``, ``optim.num_threads``)
+    rewritten to ``job``'s own field names.
+
+    Examples:
+        >>> resolve_aliases("study-shift", ["log.backend=csv", "seed=1"])
+        ['logger=csv', 'seed=1']
+        >>> resolve_aliases("train-bc", ["log.backend=csv"])
+        ['log.backend=csv']
+    """
+    aliases = COMMON_ALIASES.get(job, {})
+    out = []
+    for o in overrides:
+        key, sep, value = o.partition("=")
+        target = aliases.get(key) if sep else None
+        if target is None:
+            out.append(o)
+        else:
+            out += [f"{t}={value}" for t in ((target,) if isinstance(target, str) else target)]
+    return out
+
+
 def make_config(job: str, preset: str = "cpu", overrides=()):
-    """Build a job's config from a preset and ``key=value`` overrides."""
+    """Build a job's config from a preset and ``key=value`` overrides (the common vocabulary of
+    :data:`COMMON_ALIASES` included)."""
     module = load_job(job)
     if preset not in module.PRESETS:
         raise ValueError(f"job {job!r} has no preset {preset!r}; valid presets: {sorted(module.PRESETS)}")
-    return apply_overrides(module.PRESETS[preset](), list(overrides))
+    return apply_overrides(module.PRESETS[preset](), resolve_aliases(job, list(overrides)))
 
 
 _FORMAT = "%(levelname)s %(name)s: %(message)s"
@@ -152,6 +186,9 @@ def job_help(job: str, preset: str = "cpu") -> str:
         lines.append(f"    {name:{width}s} = {value}" + (f"\n    {'':{width}s}   {field_doc}" if field_doc else ""))
     example = next((r for r in rows if r[1] and isinstance(json.loads(r[1]), (int, float, str))
                     and not isinstance(json.loads(r[1]), bool)), None)
+    if COMMON_ALIASES.get(job):
+        lines += ["", "also accepted (the names the other jobs use): " + ", ".join(
+            f"{k} -> {v if isinstance(v, str) else ' + '.join(v)}" for k, v in COMMON_ALIASES[job].items())]
     if getattr(module, "EXAMPLE", None):
         lines += ["", f"example: torchrl-skills {job} {module.EXAMPLE}"]
     elif example:

@@ -86,3 +86,18 @@ def test_terminal_gets_every_nth_epoch_and_the_run_log_gets_all(tmp_path):
     assert [e for e in range(1, 13) if f"pretrain-skills epoch {e}/12:" in logged] == list(range(1, 13))
     assert [e for e in range(1, 13) if f"pretrain-skills epoch {e}/12:" in proc.stderr] == [2, 4, 6, 8, 10, 12]
     assert "full log in runs/smoke/pretrain-skills/torchrl-skills.log" in proc.stderr
+
+
+@pytest.mark.parametrize("job", sorted(cli.COMMON_ALIASES))
+def test_common_vocabulary_reaches_each_jobs_own_fields(job):
+    """log.run_dir / log.backend / optim.num_threads work in every job (docs/skills.md passes them to the pipeline)."""
+    from torchrl_skills.utils.config import config_to_dict
+
+    values = {"log.run_dir": "runs/alias-check", "log.backend": "csv", "optim.num_threads": "1"}
+    for alias, target in cli.COMMON_ALIASES[job].items():
+        cfg = config_to_dict(cli.make_config(job, "smoke", [f"{alias}={values[alias]}"]))
+        for t in (target,) if isinstance(target, str) else target:
+            node = cfg
+            for part in t.split("."):
+                node = node[part]
+            assert str(node) == values[alias], (job, alias, t)
