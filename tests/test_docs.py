@@ -38,6 +38,14 @@ PRELUDES = {
         "for i in range(2):\n"
         "    write_libero_hdf5(f'libero_90/KITCHEN_SCENE{i}_put_the_bowl_demo.hdf5', 2, image_size=8, seed=i)\n"
     ),
+    "skills-model.md:10": (
+        "from torchrl_skills.envs import make_env\n"
+        "from torchrl_skills.modules import SkillModelConfig\n"
+        "from torchrl_skills.testing import tiny_skill_batch\n"
+        "batch = tiny_skill_batch(2, 5, config=SkillModelConfig(num_tasks=90), image_size=84)\n"
+        "env = make_env('robosuite/Lift', cameras=('agentview', 'robot0_eye_in_hand'), image_size=84, task_id=0,\n"
+        "               seed=0)\n"
+    ),
 }
 #: blocks that take minutes: run with ``-m slow``
 SLOW = {
