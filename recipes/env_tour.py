@@ -3,8 +3,9 @@
 ``torchrl-skills env-tour --preset cpu`` builds robosuite Lift and PickPlaceCan (and a MetaWorld task when
 ``torchrl_skills.envs.metaworld`` is installed), runs ``steps`` steps of the task's scripted expert from
 ``torchrl_skills.envs.experts`` (random actions where a task has none, or with ``policy=random``), and
-writes ``<run_dir>/<suite>_<task>.png``: one row per camera, ``frames`` frames evenly spaced over the
-rollout. It reports steps/s, whether the task was solved, and the strip paths. Shift knobs can be turned
+writes ``<run_dir>/<suite>_<task>.png`` (``_yaw<deg>`` / ``_color`` added when a shift knob is on, so a
+shifted tour keeps the unshifted strips): one row per camera, labelled with the camera and the step of each frame,
+``frames`` frames evenly spaced over the rollout. It reports steps/s, whether the task was solved, and the strip paths. Shift knobs can be turned
 on to see them: ``camera_yaw=20`` orbits the main camera, ``color_shift=true`` recolours the task objects.
 """
 from __future__ import annotations
@@ -58,7 +59,8 @@ class EnvTourConfig:
     policy: str = "expert"
     """"expert" (the task's scripted expert, random where there is none) or "random"."""
     camera_yaw: float = 0.0
-    """Orbit the main robosuite camera by this many degrees (0 = no camera shift)."""
+    """Orbit the main camera (robosuite: the first non-wrist camera; MetaWorld: corner) by this many degrees
+    (0 = no camera shift)."""
     color_shift: bool = False
     """Recolour the task objects (registry TaskSpec.objects) with random colours."""
     seed: int = 0
@@ -119,10 +121,10 @@ def build_env(cfg: EnvTourConfig, task: str):
     if spec.suite == "robosuite":
         kwargs.update(robot=cfg.robot, cameras=tuple(cfg.cameras))
         main = next((c for c in cfg.cameras if "eye_in_hand" not in c), None)
-        if cfg.camera_yaw and main is not None:
-            kwargs["camera_shift"] = CameraOrbit(main, yaw=cfg.camera_yaw)
-    elif cfg.camera_yaw:
-        log.info("%s: camera_yaw applies to robosuite cameras only; ignored", task)
+    else:  # MetaWorld: its env's default camera (corner) is the one orbited
+        main = "corner"
+    if cfg.camera_yaw and main is not None:
+        kwargs["camera_shift"] = CameraOrbit(main, yaw=cfg.camera_yaw)
     if cfg.color_shift and spec.objects:
         kwargs["color_shift"] = ColorRandomizer(bodies=list(spec.objects))
     return make_env(task, **kwargs)
@@ -144,22 +146,62 @@ def make_policy(cfg: EnvTourConfig, env):
         return None, "random"
 
 
-def frame_strip(images: list[torch.Tensor], frames: int) -> np.ndarray:
+#: height of the label band above each camera row of a strip (camera name, then the step of each column)
+LABEL_HEIGHT = 22
+
+
+def frame_strip(images: list[torch.Tensor], frames: int, labels: list[str] | None = None) -> np.ndarray:
     """Rows = cameras, columns = ``frames`` evenly spaced steps; uint8 HWC.
+
+    With ``labels`` (one per camera), each row gets a band of :data:`LABEL_HEIGHT` pixels above it naming the camera
+    and the step of every column.
 
     Args:
         images: per camera, a ``(T, 3, H, W)`` uint8 tensor.
+        frames: columns.
+        labels: camera names, or None for bare frames.
 
     Examples:
         >>> strip = frame_strip([torch.zeros(10, 3, 8, 8, dtype=torch.uint8)] * 2, frames=4)
         >>> strip.shape, strip.dtype
         ((16, 32, 3), dtype('uint8'))
+        >>> frame_strip([torch.zeros(10, 3, 8, 8, dtype=torch.uint8)] * 2, 4, labels=["a", "b"]).shape
+        (60, 32, 3)
     """
     rows = []
-    for video in images:
+    for r, video in enumerate(images):
         idx = np.linspace(0, video.shape[0] - 1, frames).round().astype(int)
-        rows.append(np.concatenate([video[i].permute(1, 2, 0).cpu().numpy() for i in idx], axis=1))
+        row = np.concatenate([video[i].permute(1, 2, 0).cpu().numpy() for i in idx], axis=1)
+        if labels is not None:
+            rows.append(_label_band(row.shape[1], video.shape[-1], labels[r], idx))
+        rows.append(row)
     return np.concatenate(rows, axis=0)
+
+
+def _label_band(width: int, frame_width: int, camera: str, steps) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    band = Image.new("RGB", (width, LABEL_HEIGHT), (255, 255, 255))
+    draw = ImageDraw.Draw(band)
+    draw.text((2, 0), camera, fill=(0, 0, 0))
+    for c, step in enumerate(steps):
+        draw.text((c * frame_width + 2, 10), f"t={int(step)}", fill=(90, 90, 90))
+    return np.asarray(band, dtype=np.uint8)
+
+
+def strip_name(cfg: EnvTourConfig, task: str) -> str:
+    """``<suite>_<task>[_yaw<deg>][_color].png``: a shifted tour does not overwrite the unshifted one.
+
+    Examples:
+        >>> strip_name(EnvTourConfig(camera_yaw=20, color_shift=True), "robosuite/Lift")
+        'robosuite_Lift_yaw20_color.png'
+    """
+    name = task.replace("/", "_")
+    if cfg.camera_yaw:
+        name += f"_yaw{cfg.camera_yaw:g}"
+    if cfg.color_shift:
+        name += "_color"
+    return name + ".png"
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
@@ -192,8 +234,11 @@ def tour_one(cfg: EnvTourConfig, task: str, run_dir: Path) -> dict:
             "language_instruction": str(rollout[0][keys.LANGUAGE]),
         }
         if image_keys:
-            path = run_dir / f"{task.replace('/', '_')}.png"
-            _write_png(path, frame_strip([rollout[k] for k in sorted(image_keys)], min(cfg.frames, steps)))
+            path = run_dir / strip_name(cfg, task)
+            keys_sorted = sorted(image_keys)
+            cams = {v: c for c, v in getattr(env, "image_keys", {}).items()}  # key -> camera name
+            labels = [cams.get(k, k[-1] if isinstance(k, tuple) else str(k)) for k in keys_sorted]
+            _write_png(path, frame_strip([rollout[k] for k in keys_sorted], min(cfg.frames, steps), labels))
             out["strip"] = str(path)
         return out
     finally:
