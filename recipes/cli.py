@@ -231,6 +231,9 @@ def main(argv=None) -> int:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     if args.show:
         print(json.dumps(config_to_dict(cfg), indent=2))
+        if hasattr(module, "resolved"):  # values the run derives from the config (target env, eval tasks, ...);
+            # on stderr, so that stdout stays the config's JSON
+            print("resolved at run time: " + json.dumps(json_safe(module.resolved(cfg)), default=str), file=sys.stderr)
         return 0
     try:
         from torchrl_skills.utils.training import check_config_devices

@@ -345,6 +345,16 @@ def _eval_cfg(cfg: SkillsPipelineConfig, task: str) -> EvalConfig:
     return ev
 
 
+def resolved(cfg: SkillsPipelineConfig) -> dict:
+    """What the run derives from the config (``--show`` prints it): the evaluation of each held-out task."""
+    out = {}
+    for task in cfg.collect.heldout_tasks:
+        ev = _eval_cfg(cfg, task)
+        out[ev.task] = {"cameras": ev.cameras, "image_size": ev.image_size, "max_steps": ev.max_steps,
+                        "object_state_dim": ev.object_state_dim, "rollouts": ev.num_rollouts}
+    return {"eval": out, "demos": cfg.demos or str(Path(cfg.run_dir) / "demos")}
+
+
 def _optim(o: OptimConfig, seed: int) -> OptimConfig:
     o = copy.deepcopy(o)
     o.seed = seed

@@ -194,6 +194,9 @@ class StudyShiftConfig:
     shift: str = "camera"
     #: magnitudes to run (None: all of the shift's, in order)
     magnitudes: Optional[list[str]] = None
+    #: with magnitudes=None, run only the shift's first N magnitudes (None: all); the smoke preset uses 2, so it
+    #: works for every shift
+    num_magnitudes: Optional[int] = None
     #: run directory; results go to <run_dir>/<shift>
     run_dir: str = "runs/study-shift"
     #: datasets
@@ -218,12 +221,14 @@ class StudyShiftConfig:
             raise ValueError(f"logger must be wandb, csv or none, got {self.logger!r}")
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if self.num_magnitudes is not None and self.num_magnitudes < 1:
+            raise ValueError(f"num_magnitudes must be >= 1 (or None: all), got {self.num_magnitudes}")
 
 
 def smoke() -> StudyShiftConfig:
     """Seconds: 2 magnitudes, 2 tiny videos, 32² images, a few steps (used by the tests)."""
     return StudyShiftConfig(
-        shift="camera", magnitudes=["in-dist", "shift-1"], run_dir="runs/study-shift-smoke", logger="none",
+        shift="camera", num_magnitudes=2, run_dir="runs/study-shift-smoke", logger="none",
         data=DataConfig(root="runs/data/shift-smoke", num_videos=2, val_demos=1, image_size=32, horizon=12,
                         success_only_demos=False),
         pretrain=PretrainConfig(objectives=["vae"], model="smoke", steps=2, batch_frames=8, probe_steps=2,
@@ -262,10 +267,30 @@ def paper() -> StudyShiftConfig:
 PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
 
 
+def _magnitudes(cfg: StudyShiftConfig, spec) -> list[str]:
+    if cfg.magnitudes:
+        return list(cfg.magnitudes)
+    return list(spec.magnitudes)[: cfg.num_magnitudes] if cfg.num_magnitudes else list(spec.magnitudes)
+
+
+def resolved(cfg: StudyShiftConfig) -> dict:
+    """What the run fills in for the ``None`` fields (``--show`` prints it): the target env and the magnitudes."""
+    from torchrl_skills.envs.shift_datasets import make_shift_spec
+
+    robosuite = cfg.shift == "morphology" or (cfg.shift == "noise" and cfg.data.suite in (None, "robosuite"))
+    spec = make_shift_spec(cfg.shift, task=cfg.data.task, image_size=cfg.data.image_size or (84 if robosuite else 64),
+                           horizon=cfg.data.horizon, expert_noise=cfg.data.expert_noise, suite=cfg.data.suite)
+    t = spec.target
+    return {"target": {"suite": t.suite, "tasks": list(t.tasks), "robots": list(t.robots), "camera": t.camera,
+                       "image_size": t.image_size, "horizon": t.horizon, "expert_noise": t.noise},
+            "magnitudes": _magnitudes(cfg, spec),
+            "eval_max_steps": cfg.eval.max_steps or t.horizon, "run_dir": str(Path(cfg.run_dir) / cfg.shift)}
+
+
 def _fingerprint(cfg: StudyShiftConfig) -> str:
     """What a finished cell depends on: everything but the run directory and the logger."""
     d = config_to_dict(cfg)
-    for k in ("run_dir", "logger", "magnitudes", "threads"):
+    for k in ("run_dir", "logger", "magnitudes", "num_magnitudes", "threads"):
         d.pop(k, None)
     d["bc"].pop("modes", None)
     d["bc"].pop("references", None)
@@ -300,7 +325,7 @@ def _run(cfg: StudyShiftConfig) -> dict:
     robosuite = cfg.shift == "morphology" or (cfg.shift == "noise" and cfg.data.suite in (None, "robosuite"))
     spec = make_shift_spec(cfg.shift, task=cfg.data.task, image_size=cfg.data.image_size or (84 if robosuite else 64),
                            horizon=cfg.data.horizon, expert_noise=cfg.data.expert_noise, suite=cfg.data.suite)
-    magnitudes = list(cfg.magnitudes) if cfg.magnitudes else list(spec.magnitudes)
+    magnitudes = _magnitudes(cfg, spec)
     for m in magnitudes:
         spec.source(m)  # validates the label
     run_dir = Path(cfg.run_dir) / cfg.shift

@@ -113,5 +113,23 @@ def test_probe_demos_none_keeps_the_fingerprint_of_earlier_runs():
 
 def test_cli_show(capsys):
     assert cli_main(["study-shift", "shift=noise", "--preset", "smoke", "--show"]) == 0
-    shown = json.loads(capsys.readouterr().out)
+    out = capsys.readouterr()
+    shown = json.loads(out.out)
     assert shown["shift"] == "noise" and shown["bc"]["keep_seeds"] == 1
+    # the values the run fills in for the None fields: noise runs on robosuite Lift, 80 steps
+    resolved = json.loads(out.err.split("resolved at run time: ", 1)[1])
+    assert resolved["target"]["suite"] == "robosuite" and resolved["target"]["tasks"] == ["Lift"]
+    assert resolved["target"]["horizon"] == 12 and resolved["magnitudes"] == ["0.05", "0.8"]
+
+
+@pytest.mark.parametrize("shift", ["task", "color", "noise", "morphology"])
+def test_smoke_preset_runs_for_every_shift(shift, tmp_path):
+    """The smoke preset's magnitudes were camera's ('in-dist', 'shift-1'): the other shifts failed with "no magnitude
+    'in-dist'". num_magnitudes=2 takes each shift's own first two (morphology's second mixes robots)."""
+    cfg = _smoke(tmp_path)
+    cfg.shift = shift
+    from torchrl_skills.envs.shift_datasets import make_shift_spec
+
+    out = study_shift.main(cfg)
+    assert out["magnitudes"] == list(make_shift_spec(shift).magnitudes[:2])
+    assert out["cells_run"] == 2 + 2 * 2 and all(r["num_episodes"] >= 1 for r in out["summary"])
