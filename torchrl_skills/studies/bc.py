@@ -290,6 +290,6 @@ def evaluate_policy(policy: nn.Module, env, *, episodes: int, max_steps: int, se
 
     result = rollout_episodes(env, policy, episodes, max_steps=max_steps, seed=seed, deterministic=True)
     return {"success_rate": result.success_rate, "mean_length": result.mean_length,
-            "successes": [bool(s) for s in result.success.tolist()]}
+            "successes": [bool(s) for s in result.success.tolist()], "faults": result.faults}
 
 

@@ -479,10 +479,15 @@ def evaluation_hook(eval_cfg: EvalConfig, make_actor: Callable[[], torch.nn.Modu
         if record_key is not None and records is not None:
             records.clear()
             for td in res.data:
+                if td is None:  # an episode a fault ended (res.failure says why)
+                    continue
                 value = td.get(record_key, None)
                 if value is not None:
                     records.append(value.reshape(td.shape[0], -1)[:, 0].cpu())
-        return {"success_rate": res.success_rate, "mean_length": res.mean_length, "num_rollouts": eval_cfg.num_rollouts}
+        out = {"success_rate": res.success_rate, "mean_length": res.mean_length, "num_rollouts": eval_cfg.num_rollouts}
+        if res.faults:
+            out["faults"] = res.faults
+        return out
 
     def close():
         env = state.pop("env", None)
