@@ -12,6 +12,7 @@ import errno
 import importlib
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -255,8 +256,34 @@ def main(argv=None) -> int:
         print(f"torchrl-skills {args.job}: error: {err.strerror or err} (rerun with -v for the traceback)",
               file=sys.stderr)
         return 2
-    print(json.dumps(json_safe(metrics), indent=2, default=str, allow_nan=False))
+    print(format_summary(json_safe(metrics), run_log_path(cfg)))
     return 0
+
+
+#: a summary longer than this (indented) is printed on one line, the indented form saved beside the run's log
+SUMMARY_MAX_LINES = 60
+
+
+def format_summary(metrics, log_path: Path | None = None) -> str:
+    """The job's JSON summary for the terminal: indented when short, one line when long (the indented form then
+    goes to ``summary.json`` beside the run's log), so a big job does not flood the terminal. Always valid JSON.
+
+    Examples:
+        >>> format_summary({"a": 1})
+        '{\n  "a": 1\n}'
+        >>> format_summary({str(i): i for i in range(100)}).count("\n")
+        0
+    """
+    pretty = json.dumps(metrics, indent=2, default=str, allow_nan=False)
+    if pretty.count("\n") < SUMMARY_MAX_LINES:
+        return pretty
+    if log_path is not None and log_path.parent.is_dir():
+        out = log_path.with_name("summary.json")
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(pretty + "\n")
+        os.replace(tmp, out)
+        logging.getLogger(__name__).info("summary (%d lines indented) in %s", pretty.count("\n") + 1, out)
+    return json.dumps(metrics, default=str, allow_nan=False)
 
 
 if __name__ == "__main__":
