@@ -269,10 +269,10 @@ def format_summary(metrics, log_path: Path | None = None) -> str:
     goes to ``summary.json`` beside the run's log), so a big job does not flood the terminal. Always valid JSON.
 
     Examples:
-        >>> format_summary({"a": 1})
-        '{\n  "a": 1\n}'
-        >>> format_summary({str(i): i for i in range(100)}).count("\n")
-        0
+        >>> format_summary({"a": 1}).splitlines()
+        ['{', '  "a": 1', '}']
+        >>> len(format_summary({str(i): i for i in range(100)}).splitlines())
+        1
     """
     pretty = json.dumps(metrics, indent=2, default=str, allow_nan=False)
     if pretty.count("\n") < SUMMARY_MAX_LINES:
