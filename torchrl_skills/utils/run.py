@@ -55,7 +55,12 @@ def make_logger(backend: str, run_dir: str | os.PathLike, exp_name: str, project
 
         offline = os.environ.get("WANDB_MODE", "offline") != "online"
         os.environ.setdefault("WANDB_SILENT", "true")
-        return WandbLogger(exp_name=exp_name, offline=offline, save_dir=str(run_dir), project=project, config=config)
+        logger = WandbLogger(exp_name=exp_name, offline=offline, save_dir=str(run_dir), project=project, config=config)
+        if offline:  # say where the files went and how to upload them
+            where = getattr(getattr(getattr(logger, "experiment", None), "dir", None), "__str__", lambda: None)()
+            log.info("wandb is offline: its run files are under %s; upload them with `wandb sync %s/wandb/offline-run-*`"
+                     " (or set WANDB_MODE=online; log.backend=csv|none to skip wandb)", where or run_dir, run_dir)
+        return logger
     raise ValueError(f"unknown logger backend {backend!r}; expected one of 'wandb', 'csv', 'none'")
 
 
