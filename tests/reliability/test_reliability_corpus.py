@@ -468,17 +468,27 @@ def _edit_h5(path, fn):
         fn(f)
 
 
+def _rewrite(path, name, fn):
+    """Replace the dataset ``name`` of an HDF5 file with ``fn(its array)``."""
+    with h5py.File(path, "a") as f:
+        arr = fn(f[name][()])
+        del f[name]
+        f[name] = arr
+
+
+def _poke(index, value):
+    def fn(arr):
+        arr[index] = value
+        return arr
+
+    return fn
+
+
 @case
 def hdf5_nan_observation(tmp_path):
     p = _h5(tmp_path)
 
-    def poison(f):
-        arr = f["data/demo_1/obs/robot0_eef_pos"][()]
-        arr[2, 1] = np.nan
-        del f["data/demo_1/obs/robot0_eef_pos"]
-        f["data/demo_1/obs/robot0_eef_pos"] = arr
-
-    _edit_h5(p, poison)
+    _rewrite(p, "data/demo_1/obs/robot0_eef_pos", _poke((2, 1), np.nan))
     with pytest.raises(ValueError, match=r"data/demo_1/obs/robot0_eef_pos has 1 NaN or inf values \(steps \[2\]\)"):
         _import(p, tmp_path)
 
@@ -487,13 +497,7 @@ def hdf5_nan_observation(tmp_path):
 def hdf5_inf_reward(tmp_path):
     p = _h5(tmp_path)
 
-    def poison(f):
-        arr = f["data/demo_0/rewards"][()]
-        arr[0] = np.inf
-        del f["data/demo_0/rewards"]
-        f["data/demo_0/rewards"] = arr
-
-    _edit_h5(p, poison)
+    _rewrite(p, "data/demo_0/rewards", _poke(0, np.inf))
     with pytest.raises(ValueError, match=r"data/demo_0/rewards has 1 NaN or inf values"):
         _import(p, tmp_path)
 
@@ -502,13 +506,7 @@ def hdf5_inf_reward(tmp_path):
 def hdf5_nan_action(tmp_path):
     p = _h5(tmp_path)
 
-    def poison(f):
-        arr = f["data/demo_0/actions"][()]
-        arr[1, 3] = np.nan
-        del f["data/demo_0/actions"]
-        f["data/demo_0/actions"] = arr
-
-    _edit_h5(p, poison)
+    _rewrite(p, "data/demo_0/actions", _poke((1, 3), np.nan))
     with pytest.raises(ValueError, match=r"data/demo_0/actions has 1 NaN or inf values \(steps \[1\]\)"):
         _import(p, tmp_path)
 
@@ -517,12 +515,7 @@ def hdf5_nan_action(tmp_path):
 def hdf5_four_channel_images(tmp_path):
     p = _h5(tmp_path)
 
-    def rgba(f):
-        arr = f["data/demo_0/obs/agentview_image"][()]
-        del f["data/demo_0/obs/agentview_image"]
-        f["data/demo_0/obs/agentview_image"] = np.concatenate([arr, arr[..., :1]], -1)
-
-    _edit_h5(p, rgba)
+    _rewrite(p, "data/demo_0/obs/agentview_image", lambda arr: np.concatenate([arr, arr[..., :1]], -1))
     with pytest.raises(ValueError, match=r"data/demo_0/obs/agentview_image has 4 channels"):
         _import(p, tmp_path)
 
@@ -531,12 +524,7 @@ def hdf5_four_channel_images(tmp_path):
 def hdf5_complex_observation(tmp_path):
     p = _h5(tmp_path)
 
-    def cplx(f):
-        arr = f["data/demo_0/obs/robot0_eef_pos"][()]
-        del f["data/demo_0/obs/robot0_eef_pos"]
-        f["data/demo_0/obs/robot0_eef_pos"] = arr.astype(np.complex64)
-
-    _edit_h5(p, cplx)
+    _rewrite(p, "data/demo_0/obs/robot0_eef_pos", lambda arr: arr.astype(np.complex64))
     with pytest.raises(TypeError, match=r"data/demo_0/obs/robot0_eef_pos has complex dtype complex64"):
         _import(p, tmp_path)
 
@@ -584,12 +572,7 @@ def hdf5_unknown_filter_key(tmp_path):
 def hdf5_arrays_of_different_lengths(tmp_path):
     p = _h5(tmp_path)
 
-    def cut(f):
-        arr = f["data/demo_0/obs/robot0_eef_pos"][()]
-        del f["data/demo_0/obs/robot0_eef_pos"]
-        f["data/demo_0/obs/robot0_eef_pos"] = arr[:-1]
-
-    _edit_h5(p, cut)
+    _rewrite(p, "data/demo_0/obs/robot0_eef_pos", lambda arr: arr[:-1])
     with pytest.raises(ValueError, match=r"data/demo_0/obs/robot0_eef_pos has \d+ steps but .*actions has"):
         _import(p, tmp_path)
 
@@ -598,12 +581,7 @@ def hdf5_arrays_of_different_lengths(tmp_path):
 def hdf5_error_names_the_users_file_not_the_temp_dir(tmp_path):
     p = _h5(tmp_path)
 
-    def widen(f):
-        arr = f["data/demo_1/obs/robot0_eef_pos"][()]
-        del f["data/demo_1/obs/robot0_eef_pos"]
-        f["data/demo_1/obs/robot0_eef_pos"] = np.concatenate([arr, arr], -1)
-
-    _edit_h5(p, widen)
+    _rewrite(p, "data/demo_1/obs/robot0_eef_pos", lambda arr: np.concatenate([arr, arr], -1))
     with pytest.raises(ValueError) as err:
         _import(p, tmp_path)
     msg = str(err.value)
@@ -614,13 +592,7 @@ def hdf5_error_names_the_users_file_not_the_temp_dir(tmp_path):
 def hdf5_failed_import_leaves_nothing_and_gives_no_resume_advice(tmp_path, caplog):
     p = _h5(tmp_path)
 
-    def poison(f):
-        arr = f["data/demo_1/actions"][()]
-        arr[0, 0] = np.inf
-        del f["data/demo_1/actions"]
-        f["data/demo_1/actions"] = arr
-
-    _edit_h5(p, poison)
+    _rewrite(p, "data/demo_1/actions", _poke((0, 0), np.inf))
     with caplog.at_level(logging.WARNING), pytest.raises(ValueError):
         _import(p, tmp_path)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["lift.hdf5"]
