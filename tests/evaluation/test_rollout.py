@@ -63,3 +63,28 @@ def test_frames_conversion_and_errors():
         rollout_episodes(env, _oracle, 0)
     with pytest.raises(ValueError, match="max_steps"):
         rollout_episodes(env, _oracle, 1, max_steps=0)
+
+
+@pytest.mark.parametrize("suite", ["robosuite", "metaworld"])
+def test_step_loop_runs_the_same_episodes_as_env_rollout(suite):
+    """loop="step" (the cheaper hand loop) and loop="rollout" (env.rollout): episode for episode the same data."""
+    from torchrl_skills.envs import make_env, make_expert
+    from torchrl_skills.envs.shifts import NoisyPolicy
+
+    task = "robosuite/Lift" if suite == "robosuite" else "metaworld/reach-v3"
+    out = {}
+    for loop in ("step", "rollout"):
+        env = make_env(task, cameras=(), seed=0, horizon=30, terminate_on_success=True)
+        try:
+            policy = NoisyPolicy(make_expert(env, seed=0), 0.3, seed=1)
+            policy.reset(1)
+            out[loop] = rollout_episodes(env, policy, 3, max_steps=30, seed=5, keep_data=True, loop=loop)
+        finally:
+            env.close()
+    a, b = out["step"], out["rollout"]
+    assert a.success.tolist() == b.success.tolist() and a.length.tolist() == b.length.tolist()
+    for x, y in zip(a.data, b.data):
+        assert set(x.keys(True, True)) == set(y.keys(True, True))
+        for key in x.keys(True, True):
+            if isinstance(x.get(key), torch.Tensor):
+                torch.testing.assert_close(x.get(key), y.get(key), msg=f"{suite} {key}")

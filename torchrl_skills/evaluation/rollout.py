@@ -159,6 +159,26 @@ def _flag(td: TensorDictBase, key, shape) -> torch.Tensor:
     return torch.zeros(shape, dtype=torch.bool)
 
 
+def _step_loop(env, policy, max_steps: int) -> TensorDictBase:
+    """One episode of an unbatched env, as ``env.rollout(max_steps, policy, break_when_any_done=True)`` runs it
+    (reset, then policy / step / step_mdp until done or ``max_steps``), without its per-step generic machinery."""
+    from torchrl.envs.utils import step_mdp
+
+    mdp = getattr(env, "_step_mdp", None) or (lambda t: step_mdp(t, keep_other=True))
+    td = env.reset()
+    steps = []
+    for i in range(max_steps):
+        td = policy(td) if policy is not None else env.rand_action(td)
+        td = env.step(td)
+        nxt = mdp(td)
+        steps.append(td.copy())
+        if i == max_steps - 1 or any(bool(v.any()) for k in ("done", "terminated", "truncated")
+                                     if (v := nxt.get(k, None)) is not None):
+            break
+        td = nxt
+    return torch.stack(steps, 0)
+
+
 def rollout_episodes(
     env,
     policy: Callable[[TensorDictBase], TensorDictBase] | None,
@@ -173,6 +193,7 @@ def rollout_episodes(
     progress_bar: bool = False,
     make_env: Callable[[], object] | None = None,
     max_consecutive_faults: int = 5,
+    loop: str = "step",
 ) -> RolloutResult:
     """Run ``num_episodes`` closed-loop episodes of ``policy`` in ``env``.
 
@@ -192,6 +213,9 @@ def rollout_episodes(
         make_env: builds a fresh env after a simulator error (the broken one is not used again; the ones built here
             are closed at the end). ``None``: keep the env (its next reset may recover it).
         max_consecutive_faults: abort after this many faulty rounds in a row.
+        loop: ``"step"`` (unbatched envs: a plain ``env.step`` + ``step_mdp`` loop, the same episodes as
+            ``env.rollout`` at about half of TorchRL's per-step cost; ``benchmarks/bench_metaworld_env.py``) or
+            ``"rollout"`` (``env.rollout``; batched envs always use it).
 
     Returns:
         :class:`RolloutResult` (a faulty episode: failure, length = the steps it ran, no frames / data: ``None``).
@@ -202,6 +226,8 @@ def rollout_episodes(
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    if loop not in ("step", "rollout"):
+        raise ValueError(f"loop must be 'step' or 'rollout', got {loop!r}")
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     batch = tuple(env.batch_size)
@@ -232,13 +258,16 @@ def rollout_episodes(
                 if guard is not None:
                     guard.steps = 0
                 try:
-                    td = env.rollout(
-                        max_steps,
-                        guard,
-                        break_when_any_done=not batch,
-                        break_when_all_done=bool(batch),
-                        auto_cast_to_device=True,
-                    )
+                    if loop == "step" and not batch:
+                        td = _step_loop(env, guard, max_steps)
+                    else:
+                        td = env.rollout(
+                            max_steps,
+                            guard,
+                            break_when_any_done=not batch,
+                            break_when_all_done=bool(batch),
+                            auto_cast_to_device=True,
+                        )
                 except Exception as err:  # noqa: BLE001 - a fault ends this round's episodes only
                     reason = err.reason if isinstance(err, _EpisodeFault) else "sim_error"
                     message = str(err) if isinstance(err, _EpisodeFault) else f"{type(err).__name__}: {err}"
