@@ -119,6 +119,9 @@ def run_study_cell(cell: Cell, ctx: StudyContext) -> dict:
         "success_se": 0.0 if math.isnan(se) else se,
         "episode_se": math.sqrt(p * (1 - p) / len(episodes)),
         "num_episodes": len(episodes),
+        # episodes a fault ended (policy_error, sim_error, nan_action, nan_observation): counted as failures
+        "faults": {k: sum(e.get("faults", {}).get(k, 0) for e in evals)
+                   for k in sorted({k for e in evals for k in e.get("faults", {})})},
         "num_train_steps": int(train.batch_size[0]),
         "train_s": train_s,
         "eval_s": eval_s,
