@@ -81,3 +81,18 @@ def test_warmup_moves_the_encoder_less_at_first():
     # Adam moves a weight by at most about lr per step: 4 full steps without warm-up, 1/4 + 2/4 + 3/4 + 1 with it
     assert moved[1.0] <= 2.5 * lr * 1.05
     assert moved[1.0] < 0.8 * moved[0.0]
+
+
+def test_a_feature_constant_in_training_is_only_centred():
+    """robosuite Lift: an object-state dimension constant in the 10 training demos but 1e-3 off at test time was
+    divided by the clamped std 1e-6, so the head saw ~1e3 and the state reference's held-out MSE reached 600-5000.
+    A constant feature now gets std 1 (it is centred only); the others keep their std."""
+    from torchrl_skills.modules import GaussianMLP
+
+    mean, std = torch.tensor([0.0, 2.0]), torch.tensor([0.0, 0.5])
+    head = StandardizedHead(GaussianMLP(2, 1, num_cells=(4,)), mean, std)
+    torch.testing.assert_close(head.std, torch.tensor([1.0, 0.5]))
+    seen = {}
+    head.head.register_forward_pre_hook(lambda m, args: seen.update(x=args[0]))
+    head(torch.tensor([[1e-3, 3.0]]))
+    torch.testing.assert_close(seen["x"], torch.tensor([[1e-3, 2.0]]))  # not [[1e3, 2.0]]

@@ -40,6 +40,10 @@ class StandardizedHead(nn.Module):
     """A policy head whose concatenated inputs are standardised with fixed statistics of the training demos.
 
     ``forward(*inputs) = head((cat(inputs) - mean) / std)``; ``mean`` / ``std`` are buffers (saved, never trained).
+    A feature that is constant in the training demos (std < 1e-6: an empty object slot, a fixed quaternion
+    component) is only centred (std 1), as scikit-learn's ``StandardScaler`` does. Dividing it by a clamped 1e-6
+    instead blew a 1e-3 difference at test time up to 1e3: on robosuite Lift one such object-state dimension made
+    the state reference's held-out MSE 600-5000 and its success 0.
 
     Examples:
         >>> from torchrl_skills.modules import GaussianMLP
@@ -52,7 +56,8 @@ class StandardizedHead(nn.Module):
         super().__init__()
         self.head = head
         self.register_buffer("mean", mean.detach().clone().float())
-        self.register_buffer("std", std.detach().clone().float().clamp_min(1e-6))
+        std = std.detach().clone().float()
+        self.register_buffer("std", torch.where(std < 1e-6, torch.ones_like(std), std))
 
     def forward(self, *inputs: torch.Tensor):
         x = torch.cat([i.to(self.mean.dtype) for i in inputs], -1) if len(inputs) > 1 else inputs[0]
