@@ -159,8 +159,8 @@ class CollectionSpec:
             lo_hi = getattr(self, name)
             if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1]:
                 raise ValueError(f"CollectionSpec.{name} must be (low, high) with low <= high, got {lo_hi!r}")
-        if self.noise < 0:
-            raise ValueError(f"CollectionSpec.noise must be >= 0 (an action-noise std), got {self.noise}")
+        if not self.noise >= 0 or self.noise == float("inf"):
+            raise ValueError(f"CollectionSpec.noise must be a finite std >= 0 (an action-noise std), got {self.noise}")
         if self.image_size < 16 or self.horizon < 1:
             raise ValueError(f"CollectionSpec: image_size >= 16 and horizon >= 1 expected, got {self.image_size}, {self.horizon}")
 

@@ -110,10 +110,6 @@ def make_expert(env, *, variation=None, seed: int = 0, noise: float = 0.0, **kwa
         ValueError: the env's task has no expert (the supported tasks are listed).
         TypeError: ``env`` is not a torchrl_skills simulator env.
     """
-    import math
-
-    if not isinstance(noise, (int, float)) or not math.isfinite(noise) or noise < 0:
-        raise ValueError(f"noise must be a finite std >= 0, got {noise!r}")
     inner = unwrap_env(env)
     suite = _suite_of(inner)
     if suite == "robosuite":

@@ -31,6 +31,7 @@ carry the ground-truth segmentation. Experts without phases (``phase_names = Non
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,8 +122,8 @@ class ScriptedPolicy(TensorDictModuleBase):
     def __init__(self, env, *, variation=None, seed: int = 0, noise: float = 0.0, action_key=None,
                  record_phase: bool = False):
         super().__init__()
-        if noise < 0:
-            raise ValueError(f"noise must be >= 0 (an action-noise std), got {noise}")
+        if not math.isfinite(noise) or noise < 0:  # noise=nan silently collected noise-free demos
+            raise ValueError(f"noise must be a finite std >= 0 (an action-noise std), got {noise}")
         self.env = unwrap_env(env)
         self._variation_spec = variation
         resolve_variation(variation, 0)  # validate early

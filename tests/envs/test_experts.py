@@ -79,7 +79,7 @@ def test_noise_std_through_expert(lift):
     wild = make_expert(lift, seed=0, noise=3.2)
     td = wild(lift.reset())
     assert bool(td[keys.ACTION].abs().max() <= 1)
-    with pytest.raises(ValueError, match="noise must be >= 0"):
+    with pytest.raises(ValueError, match="noise must be a finite std >= 0"):
         make_expert(lift, noise=-0.1)
 
 
