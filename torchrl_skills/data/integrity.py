@@ -13,7 +13,8 @@ after loading) catch them; :meth:`~torchrl_skills.data.DemoDataset.open` and the
 Silent *content* corruption (flipped bytes) is found by :func:`verify`, which compares the per-leaf checksums that
 :meth:`~torchrl_skills.data.DemoWriter.close` stores (xxh3-64). On a 1 GB dataset here
 (``benchmarks/bench_checksums.py``, files in the page cache, load average 3) xxh3 hashed 1.85 GB/s against 1.07
-for crc32 and 0.81 for sha256; ``verify()`` took 0.57 s and the checksums 11 % of ``close()`` (4.8 s).
+for crc32 and 0.81 for sha256; ``verify()`` took 0.57 s and the checksums about 11 % of ``close()`` (4.8 s; estimated
+from the hash rate).
 Opening (10 ms) and sampling never hash.
 
 Examples:
