@@ -187,6 +187,19 @@ def chunk_leaf_deleted_before_close(tmp_path):
 
 
 @case
+def stored_leaf_truncated_before_a_resumed_close(tmp_path):
+    ds = _ds(tmp_path)
+    w = DemoWriter(ds.root, resume=True)
+    w.add_episode(make_episode(4, seed=9), task="task_0", language="do task 0")
+    f = _leaf(ds)
+    with open(f, "r+b") as fh:
+        fh.truncate(40)
+    with pytest.raises(ValueError, match=r"leaf 'action' is truncated: .* holds 40 bytes"):
+        w.close()
+    assert f.stat().st_size == 40  # checked before loading, so not zero-filled and copied into the new storage
+
+
+@case
 def chunk_leaf_truncated_before_close(tmp_path):
     w = _killed_writer(tmp_path)
     f = tmp_path / "killed" / "chunks" / "00000000" / "observation" / "image.memmap"

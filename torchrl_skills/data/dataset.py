@@ -12,7 +12,7 @@ from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs.transforms import Compose, Transform
 
 from torchrl_skills import keys
-from torchrl_skills.data.integrity import check_leaves, check_loaded
+from torchrl_skills.data.integrity import load_checked
 from torchrl_skills.data.transforms import AttachLanguage
 from torchrl_skills.data.writer import CHUNKS_DIR, STORAGE_DIR, read_metadata
 
@@ -235,21 +235,18 @@ class DemoDataset:
                 )
             if not episodes:
                 raise ValueError(f"{root}: incomplete dataset with no complete episode; nothing to open")
+            schema = meta.get("schema") or {}
+            stored = [e for e in episodes if not e.get("chunk")]
+            old = (load_checked(root / STORAGE_DIR, schema, sum(e["length"] for e in stored), episodes=stored)
+                   if (root / STORAGE_DIR).is_dir() else None)
             parts = []
             offset = 0
-            old = root / STORAGE_DIR if (root / STORAGE_DIR).is_dir() else None
-            schema = meta.get("schema") or {}
-            in_storage = sum(e["length"] for e in episodes if not e.get("chunk"))
-            if old is not None:
-                check_leaves(root / STORAGE_DIR, schema, in_storage)
             for e in episodes:
                 if e.get("chunk"):
-                    chunk = root / CHUNKS_DIR / f"{e['episode']:08d}"
-                    check_leaves(chunk, schema, e["length"], what=f"episode {e['episode']} of")
-                    parts.append(TensorDict.load_memmap(chunk).to_tensordict())
+                    chunk = load_checked(root / CHUNKS_DIR / f"{e['episode']:08d}", schema, e["length"],
+                                         what=f"episode {e['episode']} of", episodes=[e])
+                    parts.append(chunk.to_tensordict())
                 else:
-                    if not isinstance(old, TensorDictBase):
-                        old = TensorDict.load_memmap(old)
                     parts.append(old[offset:offset + e["length"]].to_tensordict())
                     offset += e["length"]
             logger.warning("%s: opening an incomplete dataset (%d episodes, loaded in memory)", root, len(episodes))
@@ -257,10 +254,7 @@ class DemoDataset:
         if not (root / STORAGE_DIR).is_dir():
             raise ValueError(f"{root}: the metadata says complete but {root / STORAGE_DIR} is missing; the dataset is "
                              "corrupted: restore it from a backup or rebuild it")
-        schema = meta.get("schema") or {}
-        check_leaves(root / STORAGE_DIR, schema, meta["num_steps"])  # before loading: load_memmap zero-fills short files
-        storage = TensorDict.load_memmap(root / STORAGE_DIR)
-        check_loaded(storage, schema, directory=root, episodes=episodes)
+        storage = load_checked(root / STORAGE_DIR, meta.get("schema") or {}, meta["num_steps"], episodes=episodes)
         if storage.batch_size[0] != meta["num_steps"]:
             raise ValueError(
                 f"{root}: storage holds {storage.batch_size[0]} steps but metadata lists {meta['num_steps']}; "

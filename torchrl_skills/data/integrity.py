@@ -36,7 +36,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["leaf_path", "leaf_nbytes", "check_leaves", "check_loaded", "checksum_file", "storage_checksums",
+__all__ = ["leaf_path", "leaf_nbytes", "check_leaves", "check_loaded", "load_checked", "checksum_file", "storage_checksums",
            "verify", "check_free_space", "CHECKSUM_ALGORITHM"]
 
 #: the hash of the per-leaf checksums (metadata ``checksums``)
@@ -127,6 +127,18 @@ def check_loaded(td, schema: dict, *, what: str = "dataset", directory=None, epi
                 f"episode {int(expected[step])}: the episode lengths in metadata.json do not match the data "
                 "(edited metadata?); restore metadata.json or rebuild the dataset"
             )
+
+
+def load_checked(directory: str | os.PathLike, schema: dict, num_steps: int, *, what: str = "dataset",
+                 episodes: list | None = None):
+    """``TensorDict.load_memmap(directory)`` between :func:`check_leaves` (before: it zero-fills short files) and
+    :func:`check_loaded` (after). ``episodes``: the episode-table entries the directory holds, in order."""
+    from tensordict import TensorDict
+
+    check_leaves(directory, schema, num_steps, what=what)
+    td = TensorDict.load_memmap(directory)
+    check_loaded(td, schema, what=what, directory=directory, episodes=episodes)
+    return td
 
 
 def checksum_file(path: str | os.PathLike) -> str:

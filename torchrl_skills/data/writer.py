@@ -25,7 +25,7 @@ import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 
 from torchrl_skills import keys
-from torchrl_skills.data.integrity import (CHECKSUM_ALGORITHM, check_free_space, check_leaves, check_loaded, leaf_nbytes,
+from torchrl_skills.data.integrity import (CHECKSUM_ALGORITHM, check_free_space, leaf_nbytes, load_checked,
                                            storage_checksums)
 
 __all__ = ["DemoWriter", "METADATA_FILE", "FORMAT_NAME", "FORMAT_VERSION", "read_metadata"]
@@ -434,26 +434,21 @@ class DemoWriter:
         episodes = self._meta["episodes"]
         N = sum(e["length"] for e in episodes)
         old = self.root / STORAGE_DIR
-        sources = []
-        if old.is_dir():
-            old_td = TensorDict.load_memmap(old)
-            offset = 0
-            for e in episodes:
-                if not e.get("chunk"):
-                    sources.append(old_td[offset: offset + e["length"]])
-                    offset += e["length"]
         schema = self._meta["schema"]
+        # every source is checked as open() checks it before it is copied: a missing or short leaf file would
+        # otherwise be copied as zeros into a dataset marked complete
+        sources = []
+        stored = [e for e in episodes if not e.get("chunk")]
         if old.is_dir():
-            check_leaves(old, schema, sum(e["length"] for e in episodes if not e.get("chunk")))
+            old_td = load_checked(old, schema, sum(e["length"] for e in stored), episodes=stored)
+            offset = 0
+            for e in stored:
+                sources.append(old_td[offset: offset + e["length"]])
+                offset += e["length"]
         for e in episodes:
             if e.get("chunk"):
-                # a chunk is copied only after the same check open() makes: a missing or short leaf file would
-                # otherwise be copied as zeros into a dataset marked complete
-                chunk = self._chunk_dir(e["episode"])
-                check_leaves(chunk, schema, e["length"], what=f"episode {e['episode']} of")
-                src = TensorDict.load_memmap(chunk)
-                check_loaded(src, schema, what=f"episode {e['episode']} of", directory=self.root)
-                sources.append(src)
+                sources.append(load_checked(self._chunk_dir(e["episode"]), schema, e["length"],
+                                            what=f"episode {e['episode']} of", episodes=[e]))
         tmp = self.root / f".{STORAGE_DIR}.tmp-{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
         check_free_space(self.root, sum(leaf_nbytes(spec, N) for spec in schema.values()), what="consolidate")
