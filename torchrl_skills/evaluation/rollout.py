@@ -114,7 +114,7 @@ class _EpisodeFault(Exception):
 
 def _nonfinite_leaf(td: TensorDictBase):
     for key, value in td.items(include_nested=True, leaves_only=True):
-        if key == "next" or (isinstance(key, tuple) and key[0] == "next"):
+        if isinstance(key, tuple) and key[0] == "next":
             continue
         if isinstance(value, torch.Tensor) and value.is_floating_point() and not torch.isfinite(value).all():
             return key
@@ -131,8 +131,7 @@ class _GuardedPolicy(torch.nn.Module):
         super().__init__()
         self.policy, self.action_key, self.steps = policy, action_key, 0
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        td = tensordict
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
         bad = _nonfinite_leaf(td)
         if bad is not None:
             raise _EpisodeFault("nan_observation", f"non-finite {bad!r} at step {self.steps}")

@@ -172,11 +172,7 @@ def resume_checkpoint(
     Returns:
         ``(path, payload)``, or ``(None, None)`` when there is none (or none readable).
     """
-    directory = Path(directory)
-    if not directory.is_dir():
-        return None, None
-    found = sorted(directory.glob(pattern), key=lambda p: (len(p.stem), p.stem))
-    for path in reversed(found):
+    for path in reversed(_numbered(directory, pattern)):
         try:
             return path, load_checkpoint(path, modules, optimizers)
         except CorruptCheckpointError as err:
@@ -186,8 +182,13 @@ def resume_checkpoint(
 
 def latest_checkpoint(directory: str | os.PathLike, pattern: str = "ckpt_*.pt") -> Path | None:
     """The most recently numbered checkpoint in ``directory`` (``ckpt_0005.pt`` > ``ckpt_0004.pt``), or None."""
+    found = _numbered(directory, pattern)
+    return found[-1] if found else None
+
+
+def _numbered(directory: str | os.PathLike, pattern: str) -> list[Path]:
+    """The checkpoints of ``directory`` matching ``pattern``, oldest first (``ckpt_0004.pt`` < ``ckpt_0005.pt``)."""
     directory = Path(directory)
     if not directory.is_dir():
-        return None
-    found = sorted(directory.glob(pattern), key=lambda p: (len(p.stem), p.stem))
-    return found[-1] if found else None
+        return []
+    return sorted(directory.glob(pattern), key=lambda p: (len(p.stem), p.stem))
