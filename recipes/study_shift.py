@@ -267,6 +267,15 @@ def paper() -> StudyShiftConfig:
 PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
 
 
+def _shift_spec(cfg: StudyShiftConfig):
+    """The :class:`ShiftSpec` of ``cfg`` (images 84 px on robosuite, 64 on MetaWorld, as Paper B, unless set)."""
+    from torchrl_skills.envs.shift_datasets import make_shift_spec
+
+    robosuite = cfg.shift == "morphology" or (cfg.shift == "noise" and cfg.data.suite in (None, "robosuite"))
+    return make_shift_spec(cfg.shift, task=cfg.data.task, image_size=cfg.data.image_size or (84 if robosuite else 64),
+                           horizon=cfg.data.horizon, expert_noise=cfg.data.expert_noise, suite=cfg.data.suite)
+
+
 def _magnitudes(cfg: StudyShiftConfig, spec) -> list[str]:
     if cfg.magnitudes:
         return list(cfg.magnitudes)
@@ -275,11 +284,7 @@ def _magnitudes(cfg: StudyShiftConfig, spec) -> list[str]:
 
 def resolved(cfg: StudyShiftConfig) -> dict:
     """What the run fills in for the ``None`` fields (``--show`` prints it): the target env and the magnitudes."""
-    from torchrl_skills.envs.shift_datasets import make_shift_spec
-
-    robosuite = cfg.shift == "morphology" or (cfg.shift == "noise" and cfg.data.suite in (None, "robosuite"))
-    spec = make_shift_spec(cfg.shift, task=cfg.data.task, image_size=cfg.data.image_size or (84 if robosuite else 64),
-                           horizon=cfg.data.horizon, expert_noise=cfg.data.expert_noise, suite=cfg.data.suite)
+    spec = _shift_spec(cfg)
     t = spec.target
     return {"target": {"suite": t.suite, "tasks": list(t.tasks), "robots": list(t.robots), "camera": t.camera,
                        "image_size": t.image_size, "horizon": t.horizon, "expert_noise": t.noise},
@@ -316,15 +321,13 @@ def main(cfg: StudyShiftConfig) -> dict:
 def _run(cfg: StudyShiftConfig) -> dict:
     import torch
 
-    from torchrl_skills.envs.shift_datasets import make_collection_env, make_shift_dataset, make_shift_spec, make_target_demos
+    from torchrl_skills.envs.shift_datasets import make_collection_env, make_shift_dataset, make_target_demos
     from torchrl_skills.modules import FITVID_PRESETS, FitVidEncoder
     from torchrl_skills import studies as study
 
     t_start = time.perf_counter()
     seed_everything(cfg.seed)
-    robosuite = cfg.shift == "morphology" or (cfg.shift == "noise" and cfg.data.suite in (None, "robosuite"))
-    spec = make_shift_spec(cfg.shift, task=cfg.data.task, image_size=cfg.data.image_size or (84 if robosuite else 64),
-                           horizon=cfg.data.horizon, expert_noise=cfg.data.expert_noise, suite=cfg.data.suite)
+    spec = _shift_spec(cfg)
     magnitudes = _magnitudes(cfg, spec)
     for m in magnitudes:
         spec.source(m)  # validates the label
