@@ -95,6 +95,10 @@ class EpisodeLoader:
     with ``seed + e``, so iteration is reproducible and differs between epochs. The last batch may be smaller
     unless ``drop_last=True``.
 
+    With ``world_size > 1`` (multi-process training, :mod:`torchrl_skills.utils.distributed`) ``batch_size`` is the
+    global batch: every rank draws the same permutation, cuts it into global batches and yields only its own
+    part of each (:func:`~torchrl_skills.utils.distributed.shard_batches`), so the ranks' episodes are disjoint.
+
     Built by :meth:`DemoDataset.episode_loader`.
     """
 
@@ -108,6 +112,8 @@ class EpisodeLoader:
         transform: Transform | None = None,
         drop_last: bool = False,
         device: torch.device | str = "cpu",
+        rank: int = 0,
+        world_size: int = 1,
     ) -> None:
         if not isinstance(batch_size, int) or batch_size <= 0:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
@@ -120,10 +126,28 @@ class EpisodeLoader:
         self.device = torch.device(device)
         self.epoch = 0
         self._language = AttachLanguage(dataset.languages)
+        self.set_shard(rank, world_size)
+
+    def set_shard(self, rank: int, world_size: int) -> None:
+        """Yield only rank ``rank``'s part of each global batch of ``world_size`` ranks (``0, 1``: everything)."""
+        from torchrl_skills.utils.distributed import shard_batches
+
+        if world_size > 1:
+            shard_batches([], self.batch_size, rank, world_size)  # checks the rank and batch_size >= world_size
+        self.rank, self.world_size = int(rank), int(world_size)
 
     def __len__(self) -> int:
         n = self.dataset.num_episodes
+        if self.world_size > 1:
+            return len(self._shard(list(range(n))))
         return n // self.batch_size if self.drop_last else -(-n // self.batch_size)
+
+    def _shard(self, order: list[int]) -> list[list[int]]:
+        from torchrl_skills.utils.distributed import shard_batches
+
+        if self.drop_last:
+            order = order[:len(order) - len(order) % self.batch_size]
+        return shard_batches(order, self.batch_size, self.rank, self.world_size)
 
     def set_epoch(self, epoch: int) -> None:
         """Choose the shuffling of the next pass (e.g. when resuming training at ``epoch``)."""
@@ -136,6 +160,10 @@ class EpisodeLoader:
         else:
             order = torch.arange(n)
         self.epoch += 1
+        if self.world_size > 1:
+            for positions in self._shard(order.tolist()):
+                yield self.collate(positions)
+            return
         for b in range(len(self)):
             yield self.collate(order[b * self.batch_size:(b + 1) * self.batch_size].tolist())
 
