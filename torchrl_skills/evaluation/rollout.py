@@ -68,6 +68,10 @@ class RolloutResult:
     failure: list = field(default_factory=list)
     #: Per episode: the fault's message (``""`` when none).
     failure_message: list = field(default_factory=list)
+    #: Per episode: the seed it started from when ``episode_seeds`` was given, else empty.
+    seeds: list = field(default_factory=list)
+    #: float64 [N]: the sum of the episode's rewards (0 for an env without rewards; a faulty episode: NaN).
+    returns: torch.Tensor | None = None
 
     @property
     def faults(self) -> dict:
@@ -193,6 +197,7 @@ def rollout_episodes(
     make_env: Callable[[], object] | None = None,
     max_consecutive_faults: int = 5,
     loop: str = "step",
+    episode_seeds: Sequence[int] | None = None,
 ) -> RolloutResult:
     """Run ``num_episodes`` closed-loop episodes of ``policy`` in ``env``.
 
@@ -215,6 +220,10 @@ def rollout_episodes(
         loop: ``"step"`` (unbatched envs: a plain ``env.step`` + ``step_mdp`` loop, the same episodes as
             ``env.rollout`` at about half of TorchRL's per-step cost; ``benchmarks/bench_metaworld_env.py``) or
             ``"rollout"`` (``env.rollout``; batched envs always use it).
+        episode_seeds: one seed per episode (unbatched envs): before episode i, ``env.set_seed(episode_seeds[i])``
+            and ``torch.manual_seed(episode_seeds[i])``, so an episode depends on its seed only, not on the episodes
+            before it (what :mod:`torchrl_skills.evaluation.distributed` shards on). Overrides ``seed``. The
+            caller's torch RNG state is restored afterwards.
 
     Returns:
         :class:`RolloutResult` (a faulty episode: failure, length = the steps it ran, no frames / data: ``None``).
@@ -234,12 +243,18 @@ def rollout_episodes(
         raise ValueError(f"rollout_episodes supports envs with at most one batch dim, got batch_size={list(batch)}")
     width = batch[0] if batch else 1
     rounds = math.ceil(num_episodes / width)
-    if seed is not None:
+    if episode_seeds is not None:
+        episode_seeds = [int(s) for s in episode_seeds]
+        if batch:
+            raise ValueError(f"episode_seeds needs an unbatched env (one episode per seed), got batch_size={list(batch)}")
+        if len(episode_seeds) != num_episodes:
+            raise ValueError(f"episode_seeds has {len(episode_seeds)} seeds for num_episodes={num_episodes}")
+    elif seed is not None:
         env.set_seed(seed)
     was_training = getattr(policy, "training", None)
     if isinstance(policy, torch.nn.Module):
         policy.eval()
-    successes, lengths, frames, data, failure, messages = [], [], [], [], [], []
+    successes, lengths, frames, data, failure, messages, returns = [], [], [], [], [], [], []
     interaction = InteractionType.DETERMINISTIC if deterministic else InteractionType.RANDOM
     from torchrl_skills.utils.run import progress
 
@@ -247,15 +262,21 @@ def rollout_episodes(
         n = num_episodes
         return RolloutResult(success=torch.tensor(successes[:n], dtype=torch.bool),
                              length=torch.tensor(lengths[:n], dtype=torch.int64), frames=frames[:n], data=data[:n],
-                             failure=failure[:n], failure_message=messages[:n])
+                             failure=failure[:n], failure_message=messages[:n],
+                             seeds=list(episode_seeds[:len(successes[:n])]) if episode_seeds is not None else [],
+                             returns=torch.tensor(returns[:n], dtype=torch.float64))
 
     built, consecutive = [], 0
     guard = _GuardedPolicy(policy) if policy is not None else None
+    caller_rng = torch.get_rng_state() if episode_seeds is not None else None
     try:
         with torch.no_grad(), set_interaction_type(interaction):
             for r in progress(range(rounds), desc="rollouts", disable=None if progress_bar else True):
                 if guard is not None:
                     guard.steps = 0
+                if episode_seeds is not None:
+                    env.set_seed(episode_seeds[r])
+                    torch.manual_seed(episode_seeds[r])
                 try:
                     if loop == "step" and not batch:
                         td = _step_loop(env, guard, max_steps)
@@ -274,6 +295,7 @@ def rollout_episodes(
                     for _b in range(width):
                         successes.append(False)
                         lengths.append(steps)
+                        returns.append(math.nan)
                         failure.append(reason)
                         messages.append(message)
                         if record_key is not None:
@@ -289,7 +311,7 @@ def rollout_episodes(
                     if reason == "sim_error" and make_env is not None:
                         env = make_env()
                         built.append(env)
-                        if seed is not None:
+                        if seed is not None and episode_seeds is None:
                             env.set_seed(seed + 7919 * len(built))
                     continue
                 consecutive = 0
@@ -298,11 +320,13 @@ def rollout_episodes(
                 shape = td.shape  # [B, T]
                 done = _flag(td, keys.DONE, shape)
                 success = _flag(td, success_key, shape)
+                reward = td.get(("next", keys.REWARD), None)
                 for b in range(shape[0]):
                     hits = done[b].nonzero()
                     length = int(hits[0]) + 1 if hits.numel() else shape[1]
                     successes.append(bool(success[b, :length].any()))
                     lengths.append(length)
+                    returns.append(float(reward[b, :length].double().sum()) if reward is not None else 0.0)
                     if record_key is not None:
                         frames.append(frames_to_uint8_hwc(td[b, :length].get(record_key)))
                     if keep_data:
@@ -310,6 +334,8 @@ def rollout_episodes(
                     failure.append(None)
                     messages.append("")
     finally:
+        if caller_rng is not None:
+            torch.set_rng_state(caller_rng)
         if isinstance(policy, torch.nn.Module) and was_training:
             policy.train()
         for e in built:
