@@ -206,8 +206,10 @@ def wrap_ddp(loss_module: torch.nn.Module, device: str | torch.device | None = N
                                    find_unused_parameters=True)
 
 
-def all_reduce_mean(metrics: Mapping[str, float]) -> dict[str, float]:
-    """The mean over the ranks of each metric (every rank must pass the same names); ``metrics`` in one process."""
+def all_reduce_mean(metrics: Mapping[str, float], *, sum_prefix: str = "num_") -> dict[str, float]:
+    """The mean over the ranks of each metric, or the sum for counts (names starting with ``sum_prefix``, e.g.
+    ``num_steps``), so the result reads as one process's on the global batch. Every rank must pass the same names.
+    ``metrics`` itself in one process."""
     if not is_distributed():
         return dict(metrics)
     names = sorted(metrics)
@@ -215,7 +217,9 @@ def all_reduce_mean(metrics: Mapping[str, float]) -> dict[str, float]:
     if dist.get_backend() == "nccl":
         values = values.cuda()
     dist.all_reduce(values)
-    return {k: float(v) / dist.get_world_size() for k, v in zip(names, values.cpu().tolist())}
+    n = dist.get_world_size()
+    return {k: float(v) if sum_prefix and k.startswith(sum_prefix) else float(v) / n
+            for k, v in zip(names, values.cpu().tolist())}
 
 
 def broadcast_object(obj: Any, src: int = 0) -> Any:

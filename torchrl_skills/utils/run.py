@@ -37,14 +37,16 @@ class NullLogger:
 
 
 def make_logger(backend: str, run_dir: str | os.PathLike, exp_name: str, project: str = "torchrl_skills", config: dict | None = None):
-    """A torchrl logger: ``"wandb"`` (offline by default), ``"csv"`` or ``"none"``.
+    """A torchrl logger: ``"wandb"`` (offline by default), ``"csv"`` or ``"none"``; a NullLogger on ranks > 0.
 
     Raises:
         ValueError: an unknown backend.
     """
+    from torchrl_skills.utils.distributed import is_main
+
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    if backend == "none":
+    if backend == "none" or (backend in ("csv", "wandb") and not is_main()):  # under torchrun only rank 0 logs
         return NullLogger()
     if backend == "csv":
         from torchrl.record.loggers import CSVLogger
@@ -69,5 +71,7 @@ def progress(iterable: Iterable | None = None, total: int | None = None, desc: s
     from tqdm.auto import tqdm
 
     if disable is None:
-        disable = os.environ.get("TORCHRL_SKILLS_NO_PROGRESS", "0") == "1"
+        from torchrl_skills.utils.distributed import is_main
+
+        disable = os.environ.get("TORCHRL_SKILLS_NO_PROGRESS", "0") == "1" or not is_main()
     return tqdm(iterable, total=total, desc=desc, disable=disable, dynamic_ncols=True, **kw)

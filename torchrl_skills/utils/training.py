@@ -8,6 +8,11 @@ checkpoints of several pretraining amounts. Called again with the same directory
 checkpoint, so a killed run loses at most ``checkpoint_every`` epochs. ``batches`` receives the epoch so its
 shuffling can be seeded per epoch: resumed and uninterrupted runs then see the same batches.
 
+Under torchrun (:mod:`torchrl_skills.utils.distributed`) the same call trains in every process: the loss runs in
+``DistributedDataParallel``, ``batches(epoch)`` yields each rank's own shard (:func:`fit_model` shards its
+EpisodeLoader), the epoch metrics are averaged over the ranks, ``on_epoch_end`` runs on rank 0 and its metrics are
+shared, and only rank 0 writes checkpoints (holding every rank's RNG state) and logs.
+
 Examples:
     >>> import tempfile, torch
     >>> from tensordict import TensorDict
@@ -35,8 +40,9 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_skills import keys
+from torchrl_skills.utils import distributed
 from torchrl_skills.utils.checkpoint import (check_device, latest_checkpoint, load_checkpoint, read_checkpoint,
-                                            resume_checkpoint, save_checkpoint)
+                                            resume_checkpoint, save_checkpoint, set_rng_state)
 from torchrl_skills.utils.config import config_to_dict, save_config
 from torchrl_skills.utils.run import NullLogger, progress, seed_everything
 
@@ -97,6 +103,8 @@ def fit(
     device: torch.device | str | None = None,
     extra_state: Mapping[str, Any] | None = None,
     log_every: int | None = None,
+    bf16: bool = False,
+    compile: bool = False,
 ) -> dict:
     """Train for ``epochs`` epochs with checkpoints and resume; returns ``{"history", "epoch", "resumed_from", "ckpt"}``.
 
@@ -118,10 +126,13 @@ def fit(
         resume: start from the latest checkpoint in ``ckpt_dir`` when there is one.
         desc: progress-bar label.
         log_prefix: prefix of the logged training metrics.
-        device: moves each batch there (None: leave it).
+        device: moves each batch there (None: leave it); from pinned memory, without blocking, when CUDA. Under
+            torchrun ``cuda`` means this rank's GPU.
         extra_state: saved in every checkpoint (e.g. the resolved config).
         log_every: the epoch metrics go to the log at INFO every N epochs, at the last epoch and after every
             evaluation, at DEBUG otherwise (default: a tenth of ``epochs``).
+        bf16: run the loss's forward under bf16 autocast (backward and the optimizer stay float32).
+        compile: run the loss's forward through ``torch.compile``.
 
     Raises:
         ValueError: ``epochs`` < 0 or ``checkpoint_every`` < 1.
@@ -130,7 +141,10 @@ def fit(
         raise ValueError(f"fit: epochs must be >= 0, got {epochs}")
     if checkpoint_every < 1:
         raise ValueError(f"fit: checkpoint_every must be >= 1, got {checkpoint_every}")
-    logger = logger if logger is not None else NullLogger()
+    world = distributed.init_distributed(device)  # 1 (nothing to do) outside torchrun
+    device = distributed.device_for_rank(device)
+    main = distributed.is_main()
+    logger = logger if logger is not None and main else NullLogger()
     params = [p for group in optimizer.param_groups for p in group["params"]]
     history: list[dict] = []
     start = 0
@@ -139,6 +153,18 @@ def fit(
         start = int(state["epoch"])
         history = list(state.get("history", []))
         log.info("%s: resumed from %s (epoch %d of %d)", desc, last, start, epochs)
+    rng_ranks = (state or {}).get("rng_ranks")
+    if world > 1 and rng_ranks is not None and len(rng_ranks) == world:
+        set_rng_state(rng_ranks[distributed.rank()])  # each rank's stream continues where the killed run left it
+    elif world > 1:
+        if last is not None:
+            log.warning("%s: %s was written by %s process(es), not %d; the ranks' random streams start afresh",
+                        desc, last, len(rng_ranks) if rng_ranks else 1, world)
+        distributed.seed_rank_streams()
+    forward = distributed.wrap_ddp(loss_module, device)
+    if compile:
+        forward = torch.compile(forward)
+    autocast_type = device.type if device is not None else "cpu"
     resumed_from = start
     ckpt = last
     step = sum(int(h.get("num_batches", 0)) for h in history)
@@ -148,9 +174,12 @@ def fit(
         count = 0
         bar = progress(batches(epoch), desc=f"{desc} {epoch}/{epochs}", leave=False)
         for batch in bar:
-            if device is not None:
+            if device is not None and device.type == "cuda":  # uint8 pixels cross as uint8; encoders make floats
+                batch = batch.pin_memory().to(device, non_blocking=True)
+            elif device is not None:
                 batch = batch.to(device)
-            out = loss_module(batch)
+            with torch.autocast(autocast_type, dtype=torch.bfloat16, enabled=bf16):
+                out = forward(batch)
             loss = sum_losses(out)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -166,7 +195,7 @@ def fit(
             bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
         if count == 0:
             raise ValueError(f"fit: batches({epoch}) yielded no batch; is the dataset empty?")
-        metrics: dict[str, Any] = {k: v / count for k, v in sums.items()}
+        metrics: dict[str, Any] = distributed.all_reduce_mean({k: v / count for k, v in sums.items()})
         metrics["epoch"] = epoch
         metrics["num_batches"] = count
         log_metrics(logger, {k: v for k, v in metrics.items() if k != "epoch"}, step=epoch, prefix=log_prefix)
@@ -174,17 +203,21 @@ def fit(
         saving = epoch % checkpoint_every == 0 or epoch == epochs
 
         def save():
-            return save_checkpoint(
-                checkpoint_path(ckpt_dir, epoch), modules, {"optimizer": optimizer}, epoch=epoch, history=history,
-                **dict(extra_state or {}),
-            )
+            rngs = distributed.gather_rng_states()  # every rank's (a collective); None in one process
+            path = checkpoint_path(ckpt_dir, epoch)
+            if main:
+                save_checkpoint(path, modules, {"optimizer": optimizer}, epoch=epoch, history=history,
+                                **({"rng_ranks": rngs} if rngs is not None else {}), **dict(extra_state or {}))
+            return path
 
         if saving:  # before the evaluation: a crash there must not lose the epoch just trained
             ckpt = save()
         extra = {}
         if on_epoch_end is not None:
             loss_module.eval()
-            extra = on_epoch_end(epoch, dict(metrics)) or {}
+            if main:  # evaluations, figures, files: rank 0's; the others wait for its metrics
+                extra = on_epoch_end(epoch, dict(metrics)) or {}
+            extra = distributed.broadcast_object(extra)
             log_metrics(logger, extra, step=epoch, prefix="eval/")
             metrics.update(extra)
             if saving and extra:
@@ -241,9 +274,13 @@ class OptimConfig:
     seed: int = 95
     """Seed of the model init and the data order (paper: 95, 96, 97)."""
     device: str = "cpu"
-    """Torch device."""
+    """Torch device ("cpu", "cuda"; under torchrun "cuda" is each rank's own GPU)."""
     num_threads: int = 0
     """torch CPU threads (0 = torch's default). 1 is ~8x faster than 2 on a 2-core CPU shared with other jobs."""
+    bf16: bool = False
+    """Run the loss's forward under bf16 autocast (backward and the optimizer stay float32)."""
+    compile: bool = False
+    """Run the loss's forward through torch.compile (the first batches are slow while it compiles)."""
 
     def __post_init__(self):
         if self.num_threads < 0:
@@ -551,17 +588,21 @@ def start_run(cfg, *, optim: OptimConfig | None = None, run_dir: str | os.PathLi
     if run_dir.is_file():
         raise ValueError(f"run directory {run_dir} is a file; pass log.run_dir=<a directory>")
     fresh = bool(getattr(getattr(cfg, "log", None), "fresh", False))
-    if fresh and (run_dir / "checkpoints").is_dir():
+    check_config_devices(cfg)
+    distributed.init_distributed(optim.device)  # under torchrun: join the process group; rank 0 writes below
+    if fresh and (run_dir / "checkpoints").is_dir() and distributed.is_main():
         import shutil
 
         log.warning("log.fresh=true: deleting the checkpoints of %s and starting over", run_dir)
         shutil.rmtree(run_dir / "checkpoints")
-    check_config_devices(cfg)
+    distributed.barrier()
     check_rerun_config(cfg, run_dir)
     if optim.num_threads:
         torch.set_num_threads(optim.num_threads)
     seed_everything(optim.seed)
-    save_config(cfg, run_dir / "config.json")
+    if distributed.is_main():
+        save_config(cfg, run_dir / "config.json")
+    distributed.barrier()
     return run_dir
 
 
@@ -643,8 +684,9 @@ def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, opti
     Args:
         loss_module: the loss (its parameters are optimised).
         model: saved as ``"model"`` in each checkpoint.
-        loader: an EpisodeLoader (epoch e uses the shuffle seeded with seed + e, see :func:`epoch_batches`).
-        optim: epochs, lr, weight decay, gradient clipping, checkpoint period, device.
+        loader: an EpisodeLoader (epoch e uses the shuffle seeded with seed + e, see :func:`epoch_batches`); under
+            torchrun it yields this rank's shard of each global batch of ``loader.batch_size`` episodes.
+        optim: epochs, lr, weight decay, gradient clipping, checkpoint period, device, bf16, compile.
         run_dir: the run directory.
 
     Keyword Args:
@@ -656,11 +698,14 @@ def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, opti
         What :func:`fit` returns.
     """
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=optim.lr, weight_decay=optim.weight_decay)
+    if distributed.init_distributed(optim.device) > 1 and hasattr(loader, "set_shard"):
+        loader.set_shard(distributed.rank(), distributed.world_size())
     return fit(
         loss_module, optimizer, epoch_batches(loader), epochs=optim.epochs, ckpt_dir=Path(run_dir) / "checkpoints",
         modules={"model": model}, checkpoint_every=optim.checkpoint_every, logger=logger,
         grad_clip=optim.grad_clip or None, on_epoch_end=on_epoch_end, desc=desc, device=optim.device,
-        extra_state={"model_config": dataclasses.asdict(model_config), "kind": kind},
+        extra_state={"model_config": dataclasses.asdict(model_config), "kind": kind}, bf16=optim.bf16,
+        compile=optim.compile,
     )
 
 
