@@ -7,12 +7,17 @@ pattern of robomimic's ``SequenceDataset`` without in-memory caching, from an un
 ``--no-gzip``) from a gzip-compressed copy (as robomimic's ``dataset_states_to_obs --compress`` writes). Both read from
 a warm page cache (the files were just written); the figures are per batch, medians over ``--iters`` batches.
 
-    python benchmarks/bench_sampling.py [--episodes 40] [--length 120] [--iters 30] [--no-gzip] [--dir /tmp/x]
+    python benchmarks/bench_sampling.py [--episodes 40] [--length 120] [--iters 30] [--no-gzip] [--no-hold]
+        [--dir /tmp/x]
 
-Fresh output tensors dominate the memmap side's cost (page faults on ~70 MB per batch). A second pass (unless
-``--no-reuse-freed-memory``) calls :func:`torchrl_skills.data.reuse_freed_memory` so that glibc keeps freed blocks,
-and times both readers again in the same process. ``THP_MEM_ALLOC_ENABLE=1`` (torch allocates CPU tensors on
-transparent huge pages) has a similar effect.
+Fresh output tensors would dominate the memmap side's cost (page faults on ~70 MB per batch), so
+``window_buffer`` gathers into reused output blocks by default (``reuse_buffers=True``); the
+``reuse_buffers=False`` row is the old path that allocates fresh tensors every batch. The readers are timed
+interleaved (one batch of each in turn, ``--iters`` rounds) and each timed call keeps the previous batch alive, as
+``batch = rb.sample()`` in a training loop does. A second pass (unless ``--no-reuse-freed-memory``) calls
+:func:`torchrl_skills.data.reuse_freed_memory` so that glibc keeps freed blocks (which helps h5py's fresh arrays and
+the fresh-tensor path too), and times every reader again in the same process. ``THP_MEM_ALLOC_ENABLE=1`` (torch
+allocates CPU tensors on transparent huge pages) has a similar effect.
 """
 from __future__ import annotations
 
@@ -96,14 +101,26 @@ def h5_batch(f, windows, L: int):
     return batch
 
 
-def timeit(fn, iters: int, warmup: int = 3) -> list[float]:
+def timeit_interleaved(fns: dict, iters: int, hold: bool = True, warmup: int = 3) -> dict[str, list[float]]:
+    """Per-call wall times of each reader, one call of each in turn per round (so load drift hits all alike).
+
+    With ``hold``, each reader's previous batch stays alive during its next call, as ``batch = rb.sample()`` in a
+    loop does; without it every batch is dropped as soon as it is made.
+    """
+    held = {}
     for _ in range(warmup):
-        fn()
-    times = []
+        for label, fn in fns.items():
+            held[label] = fn()
+    times = {label: [] for label in fns}
     for _ in range(iters):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
+        for label, fn in fns.items():
+            if not hold:
+                held.pop(label, None)
+            t0 = time.perf_counter()
+            held[label] = fn()
+            times[label].append(time.perf_counter() - t0)
+            if not hold:
+                held.pop(label)
     return times
 
 
@@ -117,6 +134,8 @@ def main() -> None:
     p.add_argument("--no-gzip", dest="gzip", action="store_false", help="skip the gzip-compressed HDF5 copy")
     p.add_argument("--no-reuse-freed-memory", dest="reuse_freed_memory", action="store_false",
                    help="skip the second pass with torchrl_skills.data.reuse_freed_memory()")
+    p.add_argument("--no-hold", dest="hold", action="store_false",
+                   help="drop each batch at once instead of keeping the previous one alive during the next sample")
     p.add_argument("--dir", type=str, default=None, help="work directory (default: a temp dir, removed after)")
     args = p.parse_args()
     torch.manual_seed(0)
@@ -142,11 +161,15 @@ def main() -> None:
         print(f"dataset: {ds.num_episodes} episodes x {args.length} steps, 2 x 3x84x84 uint8 "
               f"({sum(f.stat().st_size for f in (work / 'ds' / 'storage').rglob('*.memmap')) / 2**20:.0f} MiB memmap, "
               f"{sizes}; hdf5 also holds next_obs images); written in {t_build:.1f} s, exported in {t_export:.1f} s")
-        print(f"batch: {B} windows x {L} steps; median over {args.iters} batches (warm page cache), "
-              f"torch threads={torch.get_num_threads()}, THP_MEM_ALLOC_ENABLE={os.environ.get('THP_MEM_ALLOC_ENABLE', '0')}")
-        rb = ds.window_buffer(batch_size=B, slice_len=L, seed=0)
-        sample = rb.sample()
-        assert sample[keys.IMAGE].shape == (B, L, 3, 84, 84)
+        print(f"batch: {B} windows x {L} steps; median over {args.iters} interleaved rounds (warm page cache), "
+              f"torch threads={torch.get_num_threads()}, THP_MEM_ALLOC_ENABLE={os.environ.get('THP_MEM_ALLOC_ENABLE', '0')}, "
+              f"previous batch held: {args.hold}, load average {os.getloadavg()[0]:.2f}")
+        rb = ds.window_buffer(batch_size=B, slice_len=L, seed=0)  # default: reuse_buffers=True
+        rb_fresh = ds.window_buffer(batch_size=B, slice_len=L, seed=0, reuse_buffers=False)
+        a, b = rb.sample(), rb_fresh.sample()
+        assert a[keys.IMAGE].shape == (B, L, 3, 84, 84)
+        assert all(torch.equal(a.get(k), b.get(k)) for k in a.keys(True, True) if isinstance(a.get(k), torch.Tensor))
+        del a, b
         lengths = dict(zip(ds.episode_ids, ds.episode_lengths))
         gen = np.random.default_rng(0)
 
@@ -157,18 +180,19 @@ def main() -> None:
         handles = {label: h5py.File(path, "r") for label, path in files.items()}
 
         def run_all(phase: str) -> dict:
-            results = {f"memmap window_buffer (batch_time){phase}": timeit(rb.sample, args.iters)}
+            fns = {f"memmap window_buffer (default){phase}": rb.sample,
+                   f"memmap window_buffer (reuse_buffers=False){phase}": rb_fresh.sample}
             for label, f in handles.items():
                 assert h5_batch(f, windows(), L)["agentview_image"].shape == (B, L, 3, 84, 84)
-                results[f"h5py slices, {label}{phase}"] = timeit(lambda: h5_batch(f, windows(), L), args.iters)
-            return results
+                fns[f"h5py slices, {label}{phase}"] = lambda f=f: h5_batch(f, windows(), L)
+            return timeit_interleaved(fns, args.iters, hold=args.hold)
 
         def show(results: dict) -> None:
             base = statistics.median(next(iter(results.values())))
-            print(f"{'reader':58s} {'ms/batch':>9s} {'batches/s':>10s} {'vs memmap':>10s}")
+            print(f"{'reader':66s} {'ms/batch':>9s} {'batches/s':>10s} {'vs default':>11s}")
             for label, times in results.items():
                 med = statistics.median(times)
-                print(f"{label:58s} {med * 1e3:9.1f} {1 / med:10.1f} {med / base:9.2f}x")
+                print(f"{label:66s} {med * 1e3:9.1f} {1 / med:10.1f} {med / base:10.2f}x")
 
         show(run_all(""))
         if args.reuse_freed_memory:
@@ -176,6 +200,7 @@ def main() -> None:
 
             print(f"reuse_freed_memory() -> {reuse_freed_memory()}  (glibc keeps freed blocks for the next batch)")
             show(run_all(", reuse_freed_memory"))
+        print(f"load average after: {os.getloadavg()[0]:.2f}")
         for f in handles.values():
             f.close()
     finally:

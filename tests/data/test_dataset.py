@@ -182,3 +182,71 @@ def test_dataset_reopens_read_only_memmap(ds):
     torch.testing.assert_close(again.td[keys.IMAGE], ds.td[keys.IMAGE])
     ref = make_episode(LENGTHS[3], seed=3, image_keys=(keys.IMAGE, keys.WRIST_IMAGE))
     torch.testing.assert_close(again.episode(3)[keys.WRIST_IMAGE], ref[keys.WRIST_IMAGE])
+
+
+# ---------------------------------------------------------------- reused output buffers (window_buffer default)
+def _tensors(td):
+    return {k: td.get(k) for k in td.keys(True, True) if isinstance(td.get(k), torch.Tensor)}
+
+
+def _assert_same(a, b):
+    ta, tb = _tensors(a), _tensors(b)
+    assert ta.keys() == tb.keys()
+    for k in ta:
+        assert ta[k].dtype == tb[k].dtype and torch.equal(ta[k], tb[k]), k
+
+
+def _block_ptr(batch):
+    return batch[keys.IMAGE].untyped_storage().data_ptr()
+
+
+def test_window_buffer_reused_buffers_equal_fresh_path_and_are_reused(ds):
+    reused = ds.window_buffer(batch_size=16, slice_len=5, seed=4)
+    fresh = ds.window_buffer(batch_size=16, slice_len=5, seed=4, reuse_buffers=False)
+    ptrs = set()
+    batch = None
+    for _ in range(12):
+        batch = reused.sample()  # the previous batch is still referenced while the next one is gathered
+        ptrs.add(_block_ptr(batch))
+        _assert_same(batch, fresh.sample())
+        _check_windows(batch, ds, 5)
+    # a loop holding one batch cycles through two blocks, and every leaf of a batch lives in its block
+    assert len(ptrs) == 2
+    assert batch[keys.WRIST_IMAGE].untyped_storage().data_ptr() == _block_ptr(batch)
+    assert batch["action"].untyped_storage().data_ptr() == _block_ptr(batch)
+    assert fresh._storage.reuse_buffers is False and not fresh._storage._slots
+
+
+def test_window_buffer_never_overwrites_a_referenced_batch(ds):
+    reused = ds.window_buffer(batch_size=16, slice_len=5, seed=7)
+    fresh = ds.window_buffer(batch_size=16, slice_len=5, seed=7, reuse_buffers=False)
+    kept = [reused.sample() for _ in range(5)]  # more than the pool holds: the rest are allocated fresh
+    twins = [fresh.sample() for _ in range(5)]
+    # only a view of one leaf survives of the next batch: its block stays busy
+    view = reused.sample()[keys.IMAGE][:, 1]
+    twins.append(fresh.sample())
+    for _ in range(6):  # the dropped batches' blocks get reused, the held ones must not be
+        reused.sample()
+        fresh.sample()
+    for a, b in zip(kept, twins):
+        _assert_same(a, b)
+    assert torch.equal(view, twins[-1][keys.IMAGE][:, 1])
+    assert len(reused._storage._slots) == reused._storage.max_buffers == 2
+
+
+def test_demo_storage_max_buffers_is_validated(ds):
+    from torchrl_skills.data import DemoStorage
+
+    with pytest.raises(ValueError, match="max_buffers must be a positive int"):
+        DemoStorage(ds.td, reuse_buffers=True, max_buffers=0)
+
+
+@pytest.mark.gpu
+def test_window_buffer_pinned_blocks_to_cuda_equal_fresh_path(ds):
+    reused = ds.window_buffer(batch_size=16, slice_len=5, seed=2, device="cuda")
+    fresh = ds.window_buffer(batch_size=16, slice_len=5, seed=2, reuse_buffers=False)
+    assert reused._storage.pin_memory
+    out = [reused.sample() for _ in range(8)]  # asynchronous copies out of two reused pinned blocks
+    for a in out:
+        assert a[keys.IMAGE].is_cuda
+        _assert_same(a.cpu(), fresh.sample())

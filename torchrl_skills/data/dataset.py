@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -48,17 +49,105 @@ class EpisodeSliceSampler(SliceSampler):
         return self._bounds
 
 
+def _storage_use_count(t: torch.Tensor) -> int:
+    """How many tensors (views included) share ``t``'s memory: torch's own count of its storage's references."""
+    return torch._C._storage_Use_Count(t.untyped_storage()._cdata)
+
+
+class _OutputSlot:
+    """One preallocated batch: a single byte block whose typed views are the output leaves.
+
+    Every leaf of a batch gathered into the slot (and every view of one) keeps the block's storage alive, so the
+    block's storage use count tells whether any part of the batch is still referenced anywhere.
+    """
+
+    def __init__(self, like: TensorDictBase, n: int, pin_memory: bool) -> None:
+        leaves = [(k, v) for k, v in like.items(True, True) if isinstance(v, torch.Tensor)]
+        offsets, total = [], 0
+        for _, v in leaves:
+            total = -(-total // 64) * 64  # 64-byte aligned leaves
+            offsets.append(total)
+            total += n * v[0].numel() * v.element_size()
+        self.block = torch.empty(max(total, 1), dtype=torch.uint8, pin_memory=pin_memory)
+        self.out = TensorDict(batch_size=[n])
+        for (k, v), off in zip(leaves, offsets):
+            nbytes = n * v[0].numel() * v.element_size()
+            self.out.set(k, self.block[off:off + nbytes].view(v.dtype).view(n, *v.shape[1:]))
+        self.n = n
+        self.event = None  # CUDA event recorded after the last device copy out of this (pinned) block
+        self.idle_count = _storage_use_count(self.block)
+
+    def is_free(self) -> bool:
+        return _storage_use_count(self.block) == self.idle_count
+
+
 class DemoStorage(TensorStorage):
     """A read-only :class:`~torchrl.data.TensorStorage` over a (memmap) TensorDict with a faster gather.
 
     Sampled indices are gathered with one ``torch.index_select`` per entry on plain tensor views of the memory map
     (zero-copy), which copies whole rows; TensorDict's advanced indexing of ``MemoryMappedTensor`` leaves with a
     ``[B, L]`` index is about 2x slower for pixel rows.
+
+    With ``reuse_buffers=True`` (what :meth:`DemoDataset.window_buffer` uses) the gather writes into a small pool
+    of preallocated output blocks instead of fresh tensors. A fresh ~70 MB pixel batch is served by ``mmap`` and
+    page-faulted in on every sample, which is most of the sampling time; a reused block is already resident.
+    **A returned batch is never overwritten while it is referenced**: a block is reused only when no tensor, view,
+    NumPy array or autograd-saved tensor of the batch gathered into it is alive anymore (torch's storage use
+    count). Keeping a batch, or one leaf of it, therefore keeps it valid, at the cost of one more block in the pool;
+    when all ``max_buffers`` blocks are in use the batch is allocated fresh, as without reuse. A training loop
+    (``batch = rb.sample()`` then the step) cycles through two blocks. The values are identical either way.
+
+    Args:
+        storage: the dataset's TensorDict ``[N]`` (memmap leaves).
+
+    Keyword Args:
+        reuse_buffers: gather into the pool of reusable blocks (default False for the bare storage; True in
+            :meth:`DemoDataset.window_buffer`).
+        max_buffers: the most blocks kept in the pool.
+        pin_memory: allocate the blocks in page-locked memory, for asynchronous copies to a GPU. A block copied to
+            the GPU by :meth:`DemoDataset.window_buffer`'s device transform is reused only once that copy has
+            finished (a CUDA event per block).
+        **kwargs: passed to TensorStorage.
     """
 
-    def __init__(self, storage: TensorDictBase, **kwargs) -> None:
+    def __init__(self, storage: TensorDictBase, *, reuse_buffers: bool = False, max_buffers: int = 2,
+                 pin_memory: bool = False, **kwargs) -> None:
         plain = storage.apply(lambda x: x.as_subclass(torch.Tensor) if isinstance(x, torch.Tensor) else x)
         super().__init__(plain, **kwargs)
+        if not isinstance(max_buffers, int) or max_buffers < 1:
+            raise ValueError(f"max_buffers must be a positive int, got {max_buffers!r}")
+        if reuse_buffers and not hasattr(torch._C, "_storage_Use_Count"):
+            logger.info("DemoStorage: this torch cannot count storage references; output buffers are not reused")
+            reuse_buffers = False
+        self.reuse_buffers = reuse_buffers
+        self.max_buffers = max_buffers
+        self.pin_memory = pin_memory
+        self._slots: list[_OutputSlot] = []
+        self._slots_lock = threading.Lock()
+
+    def _claim(self, n: int) -> TensorDictBase | None:
+        """Views of a free pooled block for ``n`` rows (a new block while the pool has room), or None."""
+        with self._slots_lock:
+            self._slots = [s for s in self._slots if s.n == n]  # a new batch size retires the old blocks
+            slot = next((s for s in self._slots if s.is_free()), None)
+            if slot is None:
+                if len(self._slots) >= self.max_buffers:
+                    return None
+                slot = _OutputSlot(self._storage[:1], n, self.pin_memory)
+                self._slots.append(slot)
+            if slot.event is not None:
+                slot.event.synchronize()  # the last asynchronous copy out of this block has finished
+                slot.event = None
+            return slot.out.apply(lambda b: b.view(b.shape))  # new views: the block is in use from here on
+
+    def _record_copy(self, batch: TensorDictBase) -> None:
+        """Record a CUDA event after ``batch`` (gathered into a pooled block) was queued for a device copy."""
+        ptrs = {v.untyped_storage().data_ptr() for v in batch.values(True, True) if isinstance(v, torch.Tensor)}
+        with self._slots_lock:
+            for slot in self._slots:
+                if slot.block.untyped_storage().data_ptr() in ptrs:
+                    slot.event = torch.cuda.Event()
+                    slot.event.record()
 
     def get(self, index):  # noqa: D102
         if isinstance(index, tuple) and len(index) == 1:
@@ -66,12 +155,31 @@ class DemoStorage(TensorStorage):
         if isinstance(index, torch.Tensor) and not index.dtype == torch.bool and index.ndim >= 1:
             flat = index.reshape(-1).to(torch.long)
             shape = index.shape
-            return self._storage.apply(lambda x: torch.index_select(x, 0, flat).unflatten(0, shape),
-                                       batch_size=shape)
+            out = self._claim(flat.numel()) if self.reuse_buffers else None
+            if out is None:
+                return self._storage.apply(lambda x: torch.index_select(x, 0, flat).unflatten(0, shape),
+                                           batch_size=shape)
+            return self._storage.apply(lambda x, buf: torch.index_select(x, 0, flat, out=buf).unflatten(0, shape),
+                                       out, batch_size=shape)
         return super().get(index)
 
     def set(self, *args, **kwargs):  # noqa: D102
         raise ValueError("DemoStorage is read-only (it maps a demo dataset on disk); write demos with DemoWriter")
+
+
+class _PinnedDeviceCast(Transform):
+    """Copy a batch gathered into a pinned pooled block to ``device`` asynchronously, and mark the block busy
+    until the copy has run (so the next batch cannot overwrite memory the copy still reads)."""
+
+    def __init__(self, device: torch.device, storage: DemoStorage) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.device = device
+        self._demo_storage = storage
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:  # noqa: D102
+        out = tensordict.to(self.device, non_blocking=True)
+        self._demo_storage._record_copy(tensordict)
+        return out
 
 
 class _EnsureMask(Transform):
@@ -461,9 +569,12 @@ class DemoDataset:
         return self._subset(torch.tensor(sorted(keep), dtype=torch.int64))
 
     # ------------------------------------------------------------------ samplers
-    def _transform(self, transform: Transform | None, device) -> Transform:
+    def _transform(self, transform: Transform | None, device, storage: DemoStorage | None = None) -> Transform:
         parts = [_EnsureMask(), AttachLanguage(self.languages)]
-        if torch.device(device).type != "cpu":
+        device = torch.device(device)
+        if device.type == "cuda" and storage is not None and storage.pin_memory:
+            parts.append(_PinnedDeviceCast(device, storage))
+        elif device.type != "cpu":
             from torchrl.envs.transforms import DeviceCastTransform
 
             parts.append(DeviceCastTransform(device))
@@ -481,6 +592,7 @@ class DemoDataset:
         device: torch.device | str = "cpu",
         seed: int | None = None,
         prefetch: int | None = None,
+        reuse_buffers: bool = True,
     ) -> TensorDictReplayBuffer:
         """A replay buffer that samples ``[batch_size, slice_len]`` windows that never cross an episode boundary.
 
@@ -502,6 +614,13 @@ class DemoDataset:
             device: where batches go (moved before ``transform`` runs).
             seed: seeds the buffer's generator for reproducible sampling.
             prefetch: number of batches prepared in background threads.
+            reuse_buffers: gather each batch into a pool of ``2 + prefetch`` preallocated output blocks
+                (:class:`DemoStorage`; page-locked when ``device`` is a GPU) instead of fresh tensors, which saves
+                page-faulting ~70 MB per pixel batch (2-3x faster sampling, ``docs/data.md``). A batch is never
+                overwritten while any part of it is referenced: a block is reused only after everything gathered
+                into it has been released, so keeping a batch keeps it valid (it then costs one more block, or a
+                fresh allocation once the pool is full). Values are identical with ``reuse_buffers=False``,
+                which allocates fresh tensors every sample.
         """
         if not isinstance(batch_size, int) or batch_size <= 0:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
@@ -521,11 +640,14 @@ class DemoDataset:
             traj_key=keys.EPISODE,
         )
         generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        pin = reuse_buffers and torch.device(device).type == "cuda"
+        storage = DemoStorage(self._storage, reuse_buffers=reuse_buffers, max_buffers=2 + (prefetch or 0),
+                              pin_memory=pin)
         return TensorDictReplayBuffer(
-            storage=DemoStorage(self._storage),
+            storage=storage,
             sampler=sampler,
             batch_size=batch_size * slice_len,
-            transform=self._transform(transform, device),
+            transform=self._transform(transform, device, storage),
             generator=generator,
             prefetch=prefetch,
         )

@@ -24,6 +24,9 @@ def reuse_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
     effect without code: ``MALLOC_MMAP_THRESHOLD_=<bytes> MALLOC_TRIM_THRESHOLD_=<bytes>`` in the environment;
     ``THP_MEM_ALLOC_ENABLE=1`` (torch, huge pages) helps in a similar way.
 
+    :meth:`~torchrl_skills.data.DemoDataset.window_buffer` no longer needs this: it gathers into reused output
+    blocks by default (``reuse_buffers=True``). It still helps other code that allocates large fresh arrays.
+
     Args:
         threshold_bytes: the new thresholds (default 1 GiB).
 
