@@ -180,10 +180,26 @@ class EvalConfig:
     max_steps: Optional[int] = None
     #: env seed of the rollouts (every policy sees the same episodes)
     seed: int = 12345
+    #: per_episode: rollout i starts from a seed of (seed, i), the same episodes on any number of workers;
+    #: chained: the env is seeded once (the runs before sharded evaluation; workers must be 1)
+    seeding: str = "per_episode"
+    #: processes that run the rollouts (1 = this process; the results do not depend on it)
+    workers: int = 1
+    #: where workers > 1 run: process (local processes) or ray (a local Ray instance, or ray_address)
+    backend: str = "process"
+    #: the Ray cluster to join with backend=ray ('' = start a local one)
+    ray_address: str = ""
 
     def __post_init__(self):
         if self.episodes < 1:
             raise ValueError(f"eval.episodes must be >= 1, got {self.episodes}")
+        if self.seeding not in ("per_episode", "chained"):
+            raise ValueError(f"eval.seeding must be 'per_episode' or 'chained', got {self.seeding!r}")
+        if self.workers < 1 or self.backend not in ("process", "ray"):
+            raise ValueError(f"eval.workers must be >= 1 and eval.backend 'process' or 'ray', got {self.workers}, "
+                             f"{self.backend!r}")
+        if self.seeding == "chained" and self.workers > 1:
+            raise ValueError("eval.seeding=chained runs in one process: set eval.workers=1 or eval.seeding=per_episode")
 
 
 @dataclass
@@ -303,6 +319,10 @@ def _fingerprint(cfg: StudyShiftConfig) -> str:
     d["pretrain"].pop("objectives", None)
     if d["pretrain"].get("probe_demos") is None:  # None is what every run before the option did
         d["pretrain"].pop("probe_demos", None)
+    for k in ("workers", "backend", "ray_address"):  # where the rollouts run does not change them
+        d["eval"].pop(k, None)
+    if d["eval"].get("seeding") == "chained":  # what every run before the option did
+        d["eval"].pop("seeding", None)
     return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -416,13 +436,22 @@ def _run(cfg: StudyShiftConfig) -> dict:
     cells += [study.Cell(m, obj, mode, int(n)) for m in magnitudes for obj in cfg.pretrain.objectives
               for mode in cfg.bc.modes for n in cfg.bc.demo_counts]
     max_steps = cfg.eval.max_steps or spec.target.horizon
-    eval_env = make_collection_env(spec.target, seed=cfg.eval.seed)
+    if cfg.eval.workers > 1:
+        from functools import partial
+
+        from torchrl_skills.evaluation.distributed import ShardedEvaluator, ignore_policy
+
+        eval_env = ShardedEvaluator(partial(ignore_policy, partial(make_collection_env, spec.target, seed=cfg.eval.seed)),
+                                    workers=cfg.eval.workers, backend=cfg.eval.backend, address=cfg.eval.ray_address)
+    else:
+        eval_env = make_collection_env(spec.target, seed=cfg.eval.seed)
     # BCConfig holds every BCSettings field (plus the sweep's own), under the same names
     bc = study.BCSettings(**{f.name: getattr(cfg.bc, f.name) for f in dataclasses.fields(study.BCSettings)})
     bc.hidden = tuple(bc.hidden)
     ctx = study.StudyContext(demos=demo_steps, val=val, encoders=encoders, make_random_encoder=random_encoder,
                              eval_env=eval_env, bc=bc, num_seeds=cfg.bc.num_seeds, keep_seeds=cfg.bc.keep_seeds,
-                             eval_episodes=cfg.eval.episodes, max_steps=max_steps, seed=cfg.seed, eval_seed=cfg.eval.seed)
+                             eval_episodes=cfg.eval.episodes, max_steps=max_steps, seed=cfg.seed, eval_seed=cfg.eval.seed,
+                             eval_seeding=cfg.eval.seeding)
     store = study.CellStore(run_dir)
 
     def on_done(cell, record):

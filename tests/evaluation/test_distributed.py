@@ -132,3 +132,25 @@ def test_a_dead_worker_loses_only_its_episodes(tmp_path, backend):
         import ray
 
         ray.shutdown()
+
+
+def test_finetune_skills_with_two_eval_workers_equals_one(tmp_path, monkeypatch, capsys):
+    """The recipes' evaluation with eval.workers=2 runs (the actor and the env factory pickle, the skill records come
+    back) and reports what one worker does. A wiring test: at smoke scale the summary does not depend on the
+    initial states, so the episode-for-episode equality is the tests above."""
+    import json
+
+    from torchrl_skills.recipes.cli import main as cli_main
+
+    monkeypatch.chdir(tmp_path)
+    assert cli_main(["collect-demos", "--preset", "smoke", "logger=none"]) == 0
+    assert cli_main(["pretrain-skills", "--preset", "smoke", "log.backend=none"]) == 0
+    out = {}
+    for workers in (1, 2):
+        capsys.readouterr()
+        assert cli_main(["finetune-skills", "--preset", "smoke", "log.backend=none", f"eval.workers={workers}",
+                         "eval.num_rollouts=4", f"log.run_dir=runs/ft{workers}"]) == 0
+        out[workers] = json.loads(capsys.readouterr().out)
+    for key in ("success_by_epoch", "rollout_segments"):
+        assert out[1][key] == out[2][key], key
+    assert out[1]["rollout_segments"]["mean_episode_length"] > 0

@@ -101,12 +101,21 @@ def test_config_validation():
 
 def test_probe_demos_none_keeps_the_fingerprint_of_earlier_runs():
     """probe_demos=None is what every run made before the option did: their run directories must still resume."""
+    # eval.seeding=chained is how those runs seeded their rollouts (before the sharded evaluation)
     cfg = study_shift.cpu()
+    cfg.eval.seeding = "chained"
     # the fingerprint of `--preset cpu shift=camera` before the option existed (docs/results-shift.md's run); a
     # deliberate change of the cpu preset changes it too: then update this value
     assert study_shift._fingerprint(cfg) == "8630419801fb"
     fixed = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, probe_demos=10))
     assert study_shift._fingerprint(fixed) != study_shift._fingerprint(cfg)
+    # the new default seeding is another configuration; where the rollouts run is not
+    assert study_shift._fingerprint(study_shift.cpu()) != study_shift._fingerprint(cfg)
+    base = study_shift.cpu()
+    spread = dataclasses.replace(base, eval=dataclasses.replace(base.eval, workers=2, backend="ray"))
+    assert study_shift._fingerprint(spread) == study_shift._fingerprint(base)
+    with pytest.raises(ValueError, match="seeding=chained runs in one process"):
+        dataclasses.replace(cfg.eval, workers=2)
     for name, preset in study_shift.PRESETS.items():
         assert isinstance(preset(), study_shift.StudyShiftConfig), name
 

@@ -81,13 +81,21 @@ def shard_indices(num_episodes: int, workers: int, per_worker: int = 4) -> list[
     return [list(range(i, min(i + size, num_episodes))) for i in range(0, num_episodes, size)]
 
 
-def merge_shards(parts: Sequence[dict], num_episodes: int) -> RolloutResult:
-    """The shards' episode records in index order, as one :class:`RolloutResult` (every index exactly once)."""
+def merge_shards(parts: Sequence[dict], num_episodes: int, keep_key=None) -> RolloutResult:
+    """The shards' episode records in index order, as one :class:`RolloutResult` (every index exactly once).
+
+    With ``keep_key``, ``data`` holds one ``TensorDict({keep_key: values})`` per episode (None for a faulty one).
+    """
     records = sorted((r for p in parts for r in p["episodes"]), key=lambda r: r["index"])
     got = [r["index"] for r in records]
     if got != list(range(num_episodes)):
         raise RuntimeError(f"sharded evaluation: got episode indices {got}, expected 0..{num_episodes - 1}")
-    return RolloutResult(
+    data = []
+    if keep_key is not None:
+        from tensordict import TensorDict
+
+        data = [None if r.get("kept") is None else TensorDict({keep_key: r["kept"]}, [len(r["kept"])]) for r in records]
+    return RolloutResult(data=data,
         success=torch.tensor([r["success"] for r in records], dtype=torch.bool),
         length=torch.tensor([r["length"] for r in records], dtype=torch.int64),
         failure=[r["failure"] for r in records], failure_message=[r["message"] for r in records],
@@ -124,12 +132,23 @@ def _run_shard(env_blob: bytes, env_key: str, policy_blob: bytes, policy_key: st
     if env is None or getattr(env, "is_closed", False):
         env = _WORKER_ENVS[key] = make_env(policy)
     seeds = episode_seeds(seed, indices)
+    options = dict(options)
+    keep_key = options.pop("keep_key", None)
     res = rollout_episodes(env, policy, len(indices), episode_seeds=seeds, make_env=lambda: make_env(policy),
-                           **options)
+                           keep_data=keep_key is not None, **options)
     return {"pid": os.getpid(), "episodes": [
         {"index": int(i), "seed": int(s), "success": bool(res.success[j]), "length": int(res.length[j]),
-         "return": float(res.returns[j]), "failure": res.failure[j], "message": res.failure_message[j]}
+         "return": float(res.returns[j]), "failure": res.failure[j], "message": res.failure_message[j],
+         "kept": _kept(res.data[j], keep_key) if keep_key is not None else None}
         for j, (i, s) in enumerate(zip(indices, seeds))]}
+
+
+def _kept(td, key):
+    """The per-step values of ``key`` in one episode (first element of each step's entry), or None."""
+    if td is None:
+        return None
+    value = td.get(key, None)
+    return None if value is None else value.reshape(td.shape[0], -1)[:, 0].cpu()
 
 
 # ---------------------------------------------------------------------------- driver side
@@ -200,12 +219,15 @@ class ShardedEvaluator:
         self._env = None
 
     def evaluate(self, policy, num_episodes: int, *, seed: int, max_steps: int, deterministic: bool = True,
-                 success_key=keys.SUCCESS, max_consecutive_faults: int = 5, progress_bar: bool = False) -> RolloutResult:
+                 success_key=keys.SUCCESS, max_consecutive_faults: int = 5, progress_bar: bool = False,
+                 keep_key=None) -> RolloutResult:
         """Run episodes ``0..num_episodes-1`` (episode i from ``episode_seed(seed, i)``); results in index order.
 
+        ``keep_key``: also return that entry's per-step values (e.g. ``keys.SKILL_INDEX``), as ``data``.
+
         Returns:
-            :class:`RolloutResult` with ``seeds`` filled (no frames / data: keep those with
-            :func:`rollout_episodes` in one process).
+            :class:`RolloutResult` with ``seeds`` filled (no frames: keep those with :func:`rollout_episodes` in
+            one process; ``data`` only with ``keep_key``).
 
         Raises:
             RuntimeError: a shard failed ``max_retries + 1`` times (the message names its episodes).
@@ -218,8 +240,13 @@ class ShardedEvaluator:
                 self._env, self._env_key = self.make_env(policy), _architecture(policy)
             seeds = episode_seeds(seed, range(num_episodes))
             res = rollout_episodes(self._env, policy, num_episodes, episode_seeds=seeds, progress_bar=progress_bar,
-                                   make_env=lambda: self.make_env(policy), **options)
+                                   make_env=lambda: self.make_env(policy), keep_data=keep_key is not None, **options)
             self.last_workers = {os.getpid(): num_episodes}
+            if keep_key is not None:
+                from tensordict import TensorDict
+
+                res.data = [None if (v := _kept(td, keep_key)) is None else TensorDict({keep_key: v}, [len(v)])
+                            for td in res.data]
             return res
         env_blob = pickle.dumps(self.make_env)
         policy_blob = pickle.dumps(policy)
@@ -228,13 +255,13 @@ class ShardedEvaluator:
         shards = shard_indices(num_episodes, self.workers, self.per_worker)
         start = time.perf_counter()
         run = self._run_ray if self.backend == "ray" else self._run_processes
-        parts = run(shards, env_blob, env_key, policy_blob, policy_key, int(seed), options)
+        parts = run(shards, env_blob, env_key, policy_blob, policy_key, int(seed), dict(options, keep_key=keep_key))
         self.last_workers = {}
         for p in parts:
             self.last_workers[p["pid"]] = self.last_workers.get(p["pid"], 0) + len(p["episodes"])
         log.debug("sharded evaluation: %d episodes in %d shards on %s in %.1fs", num_episodes, len(shards),
                   self.last_workers, time.perf_counter() - start)
-        return merge_shards(parts, num_episodes)
+        return merge_shards(parts, num_episodes, keep_key)
 
     def _run_processes(self, shards, env_blob, env_key, policy_blob, policy_key, seed, options) -> list[dict]:
         done: dict[int, dict] = {}

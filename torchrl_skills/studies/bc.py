@@ -289,11 +289,29 @@ def make_eval_policy(result: Mapping[str, Any]) -> nn.Module:
     return make_gaussian_policy(result["head"], encoder=enc, obs_keys=result["in_keys"]).eval()
 
 
-def evaluate_policy(policy: nn.Module, env, *, episodes: int, max_steps: int, seed: int) -> dict:
-    """Success rate of ``policy`` over ``episodes`` closed-loop episodes (deterministic actions: the Gaussian mean)."""
+def evaluate_policy(policy: nn.Module, env, *, episodes: int, max_steps: int, seed: int,
+                    seeding: str = "per_episode") -> dict:
+    """Success rate of ``policy`` over ``episodes`` closed-loop episodes (deterministic actions: the Gaussian mean).
+
+    ``env`` is a TorchRL env or a :class:`~torchrl_skills.evaluation.distributed.ShardedEvaluator` (several workers).
+    ``seeding="per_episode"``: episode i starts from a seed of ``(seed, i)``, the same episodes on any number of
+    workers; ``"chained"``: the env is seeded once and episode i starts where episode i - 1 left its RNG (what the
+    study did before the sharded evaluation; a sharded evaluator cannot do it).
+    """
+    from torchrl_skills.evaluation.distributed import ShardedEvaluator, episode_seeds
     from torchrl_skills.evaluation.rollout import rollout_episodes
 
-    result = rollout_episodes(env, policy, episodes, max_steps=max_steps, seed=seed, deterministic=True)
+    if seeding not in ("per_episode", "chained"):
+        raise ValueError(f"seeding must be 'per_episode' or 'chained', got {seeding!r}")
+    if isinstance(env, ShardedEvaluator):
+        if seeding != "per_episode":
+            raise ValueError("a ShardedEvaluator seeds every episode by its index: use seeding='per_episode'")
+        result = env.evaluate(policy, episodes, seed=seed, max_steps=max_steps, deterministic=True)
+    elif seeding == "per_episode":
+        result = rollout_episodes(env, policy, episodes, max_steps=max_steps, deterministic=True,
+                                  episode_seeds=episode_seeds(seed, range(episodes)))
+    else:
+        result = rollout_episodes(env, policy, episodes, max_steps=max_steps, seed=seed, deterministic=True)
     return {"success_rate": result.success_rate, "mean_length": result.mean_length,
             "successes": [bool(s) for s in result.success.tolist()], "faults": result.faults}
 

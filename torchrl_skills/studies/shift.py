@@ -37,7 +37,8 @@ class StudyContext:
         val: held-out validation steps (the offline selection set).
         encoders: ``(magnitude, objective) -> pretrained encoder``.
         make_random_encoder: ``seed -> randomly initialised encoder`` (the random-CNN reference).
-        eval_env: the target env (reused by every cell).
+        eval_env: the target env (reused by every cell), or a
+            :class:`~torchrl_skills.evaluation.distributed.ShardedEvaluator` of it (several workers).
         bc: :class:`BCSettings`.
         num_seeds: BC seeds per cell (Paper B: 5).
         keep_seeds: seeds kept by held-out MSE (Paper B: 3).
@@ -45,6 +46,8 @@ class StudyContext:
         max_steps: rollout step limit.
         seed: base seed (BC seed ``s`` of a cell is ``1000 * seed + s``; rollouts are seeded with ``eval_seed``).
         eval_seed: the rollouts' env seed (every policy sees the same episodes).
+        eval_seeding: ``"per_episode"`` (rollout i from a seed of ``(eval_seed, i)``) or ``"chained"`` (the env
+            seeded once; the studies before the sharded evaluation); see :func:`evaluate_policy`.
     """
 
     demos: Callable[[int], TensorDictBase]
@@ -59,6 +62,7 @@ class StudyContext:
     max_steps: int = 100
     seed: int = 0
     eval_seed: int = 12345
+    eval_seeding: str = "per_episode"
 
 
 def run_study_cell(cell: Cell, ctx: StudyContext) -> dict:
@@ -96,7 +100,7 @@ def run_study_cell(cell: Cell, ctx: StudyContext) -> dict:
     kept = sorted(range(len(results)), key=lambda i: mse[i])[: ctx.keep_seeds]
     t1 = time.perf_counter()
     evals = [evaluate_policy(make_eval_policy(results[i]), ctx.eval_env, episodes=ctx.eval_episodes,
-                             max_steps=ctx.max_steps, seed=ctx.eval_seed) for i in kept]
+                             max_steps=ctx.max_steps, seed=ctx.eval_seed, seeding=ctx.eval_seeding) for i in kept]
     eval_s = time.perf_counter() - t1
     successes = [e["success_rate"] for e in evals]
     mean, se = mean_stderr(successes)

@@ -335,10 +335,20 @@ class EvalConfig:
     """Env seed of the evaluation episodes (the same initial states at every epoch)."""
     deterministic: bool = True
     """Act with the mode of each distribution (argmax k, mean z, GMM mode) instead of sampling."""
+    workers: int = 1
+    """Processes that run the rollouts (1 = this process); rollout i starts from a seed of (seed, i), so any
+    number of workers gives the same episodes (torchrl_skills.evaluation.distributed)."""
+    backend: str = "process"
+    """Where workers > 1 run: 'process' (local processes) or 'ray' (a local Ray instance, or ray_address)."""
+    ray_address: str = ""
+    """The Ray cluster to join with backend=ray ('' = start a local one)."""
 
     def __post_init__(self):
         if self.num_rollouts < 1:
             raise ValueError(f"eval.num_rollouts must be >= 1, got {self.num_rollouts}")
+        if self.workers < 1 or self.backend not in ("process", "ray"):
+            raise ValueError(f"eval.workers must be >= 1 and eval.backend 'process' or 'ray', got {self.workers}, "
+                             f"{self.backend!r}")
         if self.every < 0 or self.max_steps < 1:
             raise ValueError(f"eval.every must be >= 0 and eval.max_steps >= 1, got {self.every}, {self.max_steps}")
         self.cameras = list(self.cameras)
@@ -493,12 +503,16 @@ def evaluation_hook(eval_cfg: EvalConfig, make_actor: Callable[[], torch.nn.Modu
                     env_factory: Callable | None = None, record_key=None, records: list | None = None):
     """An ``on_epoch_end`` hook for :func:`fit` that rolls the current policy out ``eval_cfg.num_rollouts`` times.
 
-    Returns ``(hook, close)``; the env is built at the first evaluation and reused (same initial states each time,
-    from ``eval_cfg.seed``). The hook returns ``success_rate`` and ``mean_length`` on evaluated epochs. With
-    ``record_key`` (e.g. ``keys.SKILL_INDEX``), ``records`` is refilled at each evaluation with that entry's
-    per-step values of every rollout (flattened 1-d tensors).
+    Returns ``(hook, close)``. Rollouts run on a :class:`~torchrl_skills.evaluation.distributed.ShardedEvaluator`
+    with ``eval_cfg.workers`` workers; rollout i starts from a seed of ``(eval_cfg.seed, i)`` (the same initial states
+    at every evaluation, whatever the number of workers) and each worker builds its env once. ``env_factory(actor)``
+    replaces :func:`make_eval_env` (it must pickle when ``workers > 1``). The hook returns ``success_rate`` and
+    ``mean_length`` on evaluated epochs. With ``record_key`` (e.g. ``keys.SKILL_INDEX``), ``records`` is refilled
+    at each evaluation with that entry's per-step values of every rollout (flattened 1-d tensors).
     """
-    from torchrl_skills.evaluation.rollout import rollout_episodes
+    from functools import partial
+
+    from torchrl_skills.evaluation.distributed import ShardedEvaluator
 
     state: dict = {}
 
@@ -507,11 +521,13 @@ def evaluation_hook(eval_cfg: EvalConfig, make_actor: Callable[[], torch.nn.Modu
         if not due:
             return {}
         actor = make_actor()
-        if "env" not in state:
-            state["env"] = env_factory(actor) if env_factory is not None else make_eval_env(eval_cfg, actor, task_id=task_id)
-        res = rollout_episodes(
-            state["env"], actor, eval_cfg.num_rollouts, max_steps=eval_cfg.max_steps, seed=eval_cfg.seed,
-            deterministic=eval_cfg.deterministic, keep_data=record_key is not None,
+        if "evaluator" not in state:
+            make = env_factory if env_factory is not None else partial(make_eval_env, eval_cfg, task_id=task_id)
+            state["evaluator"] = ShardedEvaluator(make, workers=eval_cfg.workers, backend=eval_cfg.backend,
+                                                  address=eval_cfg.ray_address)
+        res = state["evaluator"].evaluate(
+            actor, eval_cfg.num_rollouts, seed=eval_cfg.seed, max_steps=eval_cfg.max_steps,
+            deterministic=eval_cfg.deterministic, keep_key=record_key,
         )
         if record_key is not None and records is not None:
             records.clear()
@@ -527,9 +543,9 @@ def evaluation_hook(eval_cfg: EvalConfig, make_actor: Callable[[], torch.nn.Modu
         return out
 
     def close():
-        env = state.pop("env", None)
-        if env is not None and not env.is_closed:
-            env.close()
+        evaluator = state.pop("evaluator", None)
+        if evaluator is not None:
+            evaluator.close()
 
     return hook, close
 
