@@ -73,5 +73,6 @@ def progress(iterable: Iterable | None = None, total: int | None = None, desc: s
     if disable is None:
         from torchrl_skills.utils.distributed import is_main
 
-        disable = os.environ.get("TORCHRL_SKILLS_NO_PROGRESS", "0") == "1" or not is_main()
+        # None: tqdm's own rule, no bar when stderr is not a terminal (a log file gets no bar frames)
+        disable = True if os.environ.get("TORCHRL_SKILLS_NO_PROGRESS", "0") == "1" or not is_main() else None
     return tqdm(iterable, total=total, desc=desc, disable=disable, dynamic_ncols=True, **kw)
