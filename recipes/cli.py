@@ -2,7 +2,9 @@
 
 Each job is a module of :mod:`torchrl_skills.recipes` exposing ``PRESETS`` (name -> config factory)
 and ``main(cfg) -> dict``. ``torchrl-skills list`` prints the jobs, ``torchrl-skills <job> --show``
-prints the resolved config without running it.
+prints the resolved config without running it. The training jobs of :data:`DDP_JOBS` run in N processes with
+``--nproc N`` (which launches ``torchrun --standalone --nproc_per_node=N -m torchrl_skills.recipes.cli ...``), or
+under a torchrun the user starts; rank 0 alone writes the log file and prints the summary.
 """
 from __future__ import annotations
 
@@ -32,6 +34,10 @@ JOBS = {
     "task-prediction": "task_prediction",
     "verify": "verify",
 }
+
+
+#: the jobs that train under torchrun (DDP): one process group for the job, rank 0 writes
+DDP_JOBS = ("pretrain-skills", "finetune-skills", "train-bc", "pretrain-prise", "finetune-prise")
 
 
 def load_job(name: str):
@@ -132,6 +138,11 @@ def _run_log(cfg, job: str):
     previous = pkg.level
     handler, restore = None, []
     path = run_log_path(cfg)
+    from torchrl_skills.utils.distributed import is_main
+
+    if not is_main():  # under torchrun: rank 0 writes the log file; the other ranks say only what goes wrong
+        path = None
+        pkg.setLevel(logging.WARNING)
     if path is not None and not path.parent.is_file():
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -204,6 +215,8 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", default="cpu", help="smoke | cpu | paper (default: cpu)")
     parser.add_argument("--show", action="store_true", help="print the resolved config and exit")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--nproc", type=int, default=1,
+                        help=f"train in N processes (torchrun, DDP; jobs: {', '.join(DDP_JOBS)})")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. seed=1 (see <job> --help)")
     args = parser.parse_intermixed_args(argv)
     if args.help or args.job is None:
@@ -230,6 +243,17 @@ def main(argv=None) -> int:
         cfg = make_config(args.job, args.preset, args.overrides)
     except (ValueError, KeyError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
+    from torchrl_skills.utils import distributed
+
+    if distributed.world_size() > 1 and args.job not in DDP_JOBS and not args.show:
+        parser.error(f"{args.job} does not train under torchrun; the multi-process jobs are {list(DDP_JOBS)}")
+    if args.nproc != 1 and not args.show:
+        if args.job not in DDP_JOBS or args.nproc < 1:
+            parser.error(f"--nproc {args.nproc}: multi-process training is for the jobs {list(DDP_JOBS)} and N >= 1 "
+                         f"(got job {args.job!r})")
+        if distributed.world_size() > 1:
+            parser.error("--nproc: this process already runs under torchrun (WORLD_SIZE is set); drop --nproc")
+        return distributed.launch(args.nproc, _without_nproc(argv if argv is not None else sys.argv[1:]))
     if args.show:
         print(json.dumps(config_to_dict(cfg), indent=2))
         if hasattr(module, "resolved"):  # values the run derives from the config (target env, eval tasks, ...);
@@ -242,6 +266,10 @@ def main(argv=None) -> int:
         check_config_devices(cfg)  # before any work: optim.device=cuda on a CPU machine is one line, not a traceback
         with _run_log(cfg, args.job):
             metrics = module.main(cfg)
+        main_rank = distributed.is_main()
+        distributed.shutdown()
+        if not main_rank:  # under torchrun rank 0 prints the summary
+            return 0
     except (ValueError, KeyError, TypeError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
             PermissionError) as err:
         # Bad input (unknown task, malformed dataset, ...): the message says what and how to fix it.
@@ -258,6 +286,24 @@ def main(argv=None) -> int:
         return 2
     print(format_summary(json_safe(metrics), run_log_path(cfg)))
     return 0
+
+
+def _without_nproc(argv) -> list[str]:
+    """``argv`` without its ``--nproc N`` / ``--nproc=N``.
+
+    Examples:
+        >>> _without_nproc(["train-bc", "--nproc", "2", "seed=1", "--nproc=3"])
+        ['train-bc', 'seed=1']
+    """
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--nproc":
+            skip = True
+        elif not a.startswith("--nproc="):
+            out.append(a)
+    return out
 
 
 #: a summary longer than this (indented) is printed on one line, the indented form saved beside the run's log

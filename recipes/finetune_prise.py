@@ -27,6 +27,7 @@ from typing import ClassVar
 from torchrl_skills.recipes.pretrain_prise import tokenizer_path
 from torchrl_skills.recipes.pretrain_skills import _check_task_ids
 from torchrl_skills.utils import make_logger, seed_everything
+from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
     DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint,
     open_demos, results_from_history, start_run,
@@ -144,7 +145,7 @@ def main(cfg: FinetunePriseConfig) -> dict:
     seed_everything(cfg.optim.seed)  # the token-policy init and data order do not depend on what loading consumed
     if model.token_policy is None:
         model.add_token_policy(tokenizer)
-    if tokenizer is not None:
+    if tokenizer is not None and is_main():
         tokenizer.save(run_dir / "tokenizer.json")  # so that load_prise_model reads this run's checkpoints too
     ds = open_demos(cfg.data)
     _check_task_ids(ds, model.config.num_tasks, "the pretrained model's config")
@@ -167,8 +168,9 @@ def main(cfg: FinetunePriseConfig) -> dict:
         close()
     pt = int(payload.get("epoch", -1))
     table = results_from_history(out["history"], method=cfg.method, task=task_name, seed=cfg.optim.seed, pretrain_epochs=pt)
-    table.to_csv(run_dir / "results.csv")
-    if len(table):
+    if is_main():  # under torchrun rank 0 writes
+        table.to_csv(run_dir / "results.csv")
+    if len(table) and is_main():
         plot_success_curve(table, run_dir / "success_curve.png", title=f"{cfg.method} on {task_name}")
     success = {r.epoch: r.success for r in table.records}
     last = out["history"][-1] if out["history"] else {}

@@ -24,6 +24,7 @@ from typing import ClassVar
 from torchrl_skills import keys
 from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _check_task_ids
 from torchrl_skills.utils import make_logger, seed_everything
+from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
     DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint,
     open_demos,
@@ -118,8 +119,9 @@ def main(cfg: FinetuneSkillsConfig) -> dict:
         close()
     pt = int(payload.get("epoch", -1))
     table = results_from_history(out["history"], method=cfg.method, task=task_name, seed=cfg.optim.seed, pretrain_epochs=pt)
-    table.to_csv(run_dir / "results.csv")
-    if len(table):
+    if is_main():  # under torchrun rank 0 writes
+        table.to_csv(run_dir / "results.csv")
+    if len(table) and is_main():
         plot_success_curve(table, run_dir / "success_curve.png", title=f"{cfg.method} on {task_name}")
     return _summary(cfg, out, table, skill_log, model.config.num_skills, start, payload)
 

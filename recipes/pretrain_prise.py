@@ -25,6 +25,7 @@ from pathlib import Path
 from torchrl_skills.modules.prise import PriseModelConfig
 from torchrl_skills.recipes.pretrain_skills import _check_task_ids
 from torchrl_skills.utils import make_logger
+from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run
 
 log = logging.getLogger(__name__)
@@ -192,8 +193,10 @@ def main(cfg: PretrainPriseConfig) -> dict:
     out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="prise", model_config=cfg.model, logger=logger,
                     on_epoch_end=stage_two, desc="pretrain-prise")
     final = tokenizer_path(run_dir, out["epoch"])
-    vocab = learn_vocabulary(model, ds, cfg.bpe, final) if not final.is_file() else {}
-    (run_dir / "tokenizer.json").write_text(final.read_text())
+    vocab = {}
+    if is_main():  # under torchrun rank 0 writes (stage II ran there, in fit's on_epoch_end)
+        vocab = learn_vocabulary(model, ds, cfg.bpe, final) if not final.is_file() else {}
+        (run_dir / "tokenizer.json").write_text(final.read_text())
     last = out["history"][-1] if out["history"] else {}
     return {
         "epochs": out["epoch"],

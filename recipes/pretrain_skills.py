@@ -23,6 +23,7 @@ import torch
 
 from torchrl_skills import keys
 from torchrl_skills.utils import make_logger
+from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run
 
 log = logging.getLogger(__name__)
@@ -239,7 +240,7 @@ def main(cfg: PretrainSkillsConfig) -> dict:
     logger = make_logger(cfg.log.backend, run_dir, "pretrain-skills", project=cfg.log.project)
     out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="skills", model_config=cfg.model, logger=logger,
                     desc="pretrain-skills")
-    stats = segmentation_report(model, ds, run_dir, cfg.segmentation_demos) if ds.num_episodes else {}
+    stats = segmentation_report(model, ds, run_dir, cfg.segmentation_demos) if ds.num_episodes and is_main() else {}
     last = out["history"][-1] if out["history"] else {}
     return {
         "epochs": out["epoch"],

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from torchrl_skills.modules.bc import BCModelConfig, make_bc_model
 from torchrl_skills.recipes.pretrain_skills import _check_task_ids
 from torchrl_skills.utils import make_logger, seed_everything
+from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
     DataConfig, EvalConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, open_demos,
     results_from_history, start_run,
@@ -157,8 +158,9 @@ def main(cfg: TrainBCConfig) -> dict:
     if cfg.stage == "finetune":
         table = results_from_history(out["history"], method=cfg.method_name, task=task_name, seed=cfg.optim.seed,
                                      pretrain_epochs=int(payload.get("epoch", 0)))
-        table.to_csv(run_dir / "results.csv")
-        if len(table):
+        if is_main():  # under torchrun rank 0 writes
+            table.to_csv(run_dir / "results.csv")
+        if len(table) and is_main():
             plot_success_curve(table, run_dir / "success_curve.png", title=f"{cfg.method_name} on {task_name}")
         success = {r.epoch: r.success for r in table.records}
         result.update(

@@ -117,3 +117,30 @@ def test_killed_two_process_run_resumes_to_the_uninterrupted_weights(tmp_path):
                                      weights_only=False)["modules"]["model"]
     assert _max_diff(load("run", 3), load("full", 3)) < 1e-6
     assert _max_diff(load("full", 3), load("full", 2)) > 1e-3  # epoch 3 did train
+
+
+def test_cli_nproc_runs_a_job_in_two_processes_with_rank_0_writing(tmp_path):
+    write_multitask_demos(tmp_path / "demos")
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torchrl_skills.recipes.cli", "pretrain-skills", "--preset", "smoke", "--nproc", "2",
+           f"data.root={tmp_path / 'demos'}", "data.tasks=[Stack,PickPlaceCan,PickPlaceMilk]", f"log.run_dir={run}",
+           "data.batch_size=4"]
+    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
+    proc = subprocess.run(cmd, env=env | {"OMP_NUM_THREADS": "1", "TORCHRL_SKILLS_NO_PROGRESS": "1"},
+                          capture_output=True, text=True, timeout=240, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert proc.stdout.count('"wall_time_s"') == 1 and '"resumed_from": 0' in proc.stdout  # rank 0's summary only
+    assert "rank 0 of 2 (gloo)" in proc.stderr and "rank 1 of 2" not in proc.stderr
+    log = (run / "torchrl-skills.log").read_text()
+    assert "rank 0 of 2" in log and "rank 1" not in log
+    assert (run / "segmentation.png").is_file() and checkpoint_path(run / "checkpoints", 2).is_file()
+    payload = torch.load(checkpoint_path(run / "checkpoints", 2), weights_only=False)
+    assert len(payload["rng_ranks"]) == 2 and payload["history"][0]["num_batches"] == 2  # 8 episodes, global batch 4
+
+
+def test_cli_refuses_nproc_for_a_job_that_does_not_train(capsys):
+    from torchrl_skills.recipes import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["collect-demos", "--preset", "smoke", "--nproc", "2"])
+    assert "multi-process training is for the jobs" in capsys.readouterr().err
