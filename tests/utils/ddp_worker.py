@@ -8,6 +8,11 @@ the episode ids it trained on to ``OUT/<run>/episodes_rank<r>.json``.
 z) for EPOCHS epochs into ``OUT/RUN`` (then ``OUT/RUN2``, ...), resuming what is there; with KILL_AT, rank 0 SIGKILLs itself right after the
 checkpoint of epoch KILL_AT is written. ``DDP_WORKER_BREAK=rng`` is the broken version of resume: the ranks do
 not restore their own RNG streams from the checkpoint (each takes rank 0's, as a one-process checkpoint has).
+
+``python ddp_worker.py encoder OUT RUN STEPS [KILL_AT]``: the study's encoder pretraining (β-VAE, tiny FitVid) on the
+videos of ``OUT/videos`` for STEPS steps into ``OUT/RUN/enc.pt``; with KILL_AT, rank 0 SIGKILLs itself right after
+the checkpoint of step KILL_AT. Each rank writes the videos it trained on and its final weights.
+``DDP_WORKER_BREAK=ddp`` removes the gradient averaging.
 """
 from __future__ import annotations
 
@@ -93,7 +98,38 @@ def skills(out: Path, run: str, epochs: int, kill_at: int | None) -> None:
                                                           "history": res["history"]}))
 
 
+def encoder(out: Path, run: str, steps: int, kill_at: int | None) -> None:
+    import torchrl_skills.utils.checkpoint as checkpoint
+    from torchrl_skills.studies.pretraining import pretrain_encoder
+
+    seen: list = []
+    window_buffer = DemoDataset.window_buffer
+
+    def recording(self, *args, **kwargs):  # the first buffer built is the training one
+        seen.append(self.episode_ids)
+        return window_buffer(self, *args, **kwargs)
+
+    save = checkpoint.save_checkpoint
+
+    def save_then_kill(path, *args, **kwargs):
+        out_path = save(path, *args, **kwargs)
+        if kill_at is not None and kwargs.get("step") == kill_at:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return out_path
+
+    DemoDataset.window_buffer, checkpoint.save_checkpoint = recording, save_then_kill
+    enc, info = pretrain_encoder("vae", DemoDataset.open(out / "videos"), out / run / "enc.pt", image_size=16,
+                                 widths=(8, 16), blocks_per_stage=1, latent_dim=16, steps=steps, batch_frames=8,
+                                 seed=0, eval_every=2, val_fraction=0.25)
+    r = distributed.rank()
+    (out / run / f"episodes_rank{r}.json").write_text(json.dumps({"train": seen[0], "steps": info["steps"],
+                                                                   "curve": info["curve"]}))
+    torch.save({k: v.detach() for k, v in enc.named_parameters()}, out / run / f"weights_rank{r}.pt")  # BN stats are per rank
+
+
 if __name__ == "__main__":
+    if os.environ.get("DDP_WORKER_BREAK") == "ddp":
+        distributed.wrap_ddp = lambda module, device=None: module
     if os.environ.get("DDP_WORKER_BREAK") == "rng":
         import torchrl_skills.utils.training as _training
 
@@ -106,4 +142,6 @@ if __name__ == "__main__":
     elif mode == "skills":
         for run in sys.argv[3].split(","):  # several runs one after the other, in one launch
             skills(out, run, int(sys.argv[4]), int(sys.argv[5]) if len(sys.argv) > 5 else None)
+    elif mode == "encoder":
+        encoder(out, sys.argv[3], int(sys.argv[4]), int(sys.argv[5]) if len(sys.argv) > 5 else None)
     distributed.shutdown()

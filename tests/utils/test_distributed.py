@@ -144,3 +144,20 @@ def test_cli_refuses_nproc_for_a_job_that_does_not_train(capsys):
     with pytest.raises(SystemExit):
         cli.main(["collect-demos", "--preset", "smoke", "--nproc", "2"])
     assert "multi-process training is for the jobs" in capsys.readouterr().err
+
+
+def test_study_encoder_pretraining_on_two_processes_shards_syncs_and_resumes(tmp_path):
+    """The study's own loop (pretrain_encoder): disjoint per-rank videos, the same weights on both ranks (they differ
+    without DDP: checked by hand with DDP_WORKER_BREAK=ddp), and a run SIGKILLed at step 4 that resumes to step 6."""
+    make_dataset(tmp_path / "videos", 8, lengths=[12] * 8, image_size=16, state_dim=4, object_dim=6, action_dim=4)
+    killed = _launch(["encoder", tmp_path, "run", 6, 4])
+    assert killed.returncode != 0 and torch.load(tmp_path / "run" / "enc.pt", weights_only=False)["step"] == 4
+    _ok(_launch(["encoder", tmp_path, "run", 6]))
+    ckpt = torch.load(tmp_path / "run" / "enc.pt", weights_only=False)
+    assert ckpt["step"] == 6 and ckpt["done"] and len(ckpt["rng_ranks"]) == 2
+    info = [json.loads((tmp_path / "run" / f"episodes_rank{r}.json").read_text()) for r in (0, 1)]
+    assert set(info[0]["train"]).isdisjoint(info[1]["train"]) and len(info[0]["train"]) == len(info[1]["train"]) == 3
+    assert info[0]["steps"] == info[1]["steps"] == 6 and info[0]["curve"] == info[1]["curve"]
+    w = [torch.load(tmp_path / "run" / f"weights_rank{r}.pt") for r in (0, 1)]
+    assert _max_diff(*w) == 0.0
+    assert [c[0] for c in ckpt["curve"]] == [2, 4, 6]

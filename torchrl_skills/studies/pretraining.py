@@ -114,6 +114,7 @@ def pretrain_encoder(
     num_candidates: int = 4,
     figure: bool = True,
     desc: str = "pretrain",
+    device: str | torch.device = "cpu",
 ) -> tuple[nn.Module, dict]:
     """Pretrain a FitVid encoder on a video dataset with one objective until its validation loss levels off.
 
@@ -127,6 +128,12 @@ def pretrain_encoder(
 
     Resumable: the checkpoint at ``ckpt_path`` holds model, optimizer, RNG, the curves and the candidates; a
     finished one (``done: True``) is loaded instead of training again, a partial one resumes at its step.
+
+    Under torchrun (:mod:`torchrl_skills.utils.distributed`) every rank calls it: the training videos are split
+    into disjoint per-rank shards, each rank samples ``1/N`` of the step's windows from its own shard, the loss runs
+    in DDP (gradients averaged), rank 0 measures the held-out loss (and shares it, so every rank stops at the same
+    step) and alone writes the checkpoint (with every rank's RNG state) and the figure. TCN's negatives come from
+    the videos of the rank's own windows.
 
     Args:
         objective: one of :data:`OBJECTIVES`.
@@ -150,6 +157,7 @@ def pretrain_encoder(
         num_candidates: snapshots kept for the probe selection.
         figure: write the loss-curve PNG.
         desc: progress bar label.
+        device: where the encoder trains (``"cuda"``: under torchrun each rank's GPU); videos cross as uint8.
 
     Returns:
         ``(encoder, info)``: the final encoder in eval mode and ``{"final_loss", "steps", "wall_s", "loaded",
@@ -158,7 +166,8 @@ def pretrain_encoder(
     """
     from torchrl_skills import keys
     from torchrl_skills.modules import FitVidEncoder
-    from torchrl_skills.utils.checkpoint import load_checkpoint, save_checkpoint
+    from torchrl_skills.utils import distributed
+    from torchrl_skills.utils.checkpoint import load_checkpoint, save_checkpoint, set_rng_state
     from torchrl_skills.utils.run import seed_everything
     from torchrl_skills.utils.training import sum_losses
 
@@ -168,19 +177,23 @@ def pretrain_encoder(
         raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
     if patience is not None and patience < 1:
         raise ValueError(f"patience must be >= 1 or None, got {patience}")
+    world = distributed.init_distributed(device)  # 1 outside torchrun
+    device = distributed.device_for_rank(device)
+    main = distributed.is_main()
     seed_everything(seed)
     encoder = FitVidEncoder(image_size=image_size, widths=tuple(widths), blocks_per_stage=blocks_per_stage,
                             latent_dim=latent_dim, variational=True)
     action_dim = int(dataset.td[keys.ACTION].shape[-1])
     loss = make_pretraining_loss(objective, encoder, image_size=image_size, widths=widths,
                                  blocks_per_stage=blocks_per_stage, latent_dim=latent_dim, action_dim=action_dim,
-                                 horizon=horizon, beta=beta)
+                                 horizon=horizon, beta=beta).to(device)
     optim = torch.optim.Adam(loss.parameters(), lr=lr)
     ckpt_path = Path(ckpt_path)
     fig_path = ckpt_path.with_name(ckpt_path.stem + "_curve.png")
     start, history, curve, candidates = 0, [], [], {}
+    state = None
     if ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path, {"loss": loss}, {"optim": optim})
+        state = load_checkpoint(ckpt_path, {"loss": loss}, {"optim": optim}, map_location=device)
         start, history = int(state["step"]), list(state.get("history", []))
         curve, candidates = list(state.get("curve", [])), dict(state.get("candidates", {}))
         if state.get("done"):
@@ -188,31 +201,44 @@ def pretrain_encoder(
             return encoder, {"final_loss": history[-1] if history else math.nan, "steps": start, "wall_s": 0.0,
                              "loaded": True, "stopped_early": bool(state.get("stopped_early")), "curve": curve,
                              "candidates": candidates, "figure": str(fig_path) if fig_path.is_file() else None}
+    rng_ranks = (state or {}).get("rng_ranks")
+    if world > 1 and rng_ranks is not None and len(rng_ranks) == world:
+        set_rng_state(rng_ranks[distributed.rank()])
+    elif world > 1:
+        distributed.seed_rank_streams()
     n_val = 0 if dataset.num_episodes < 2 or val_fraction == 0 else max(1, round(val_fraction * dataset.num_episodes))
     train_ds, val_ds = dataset.split(n_val / dataset.num_episodes, seed=seed) if n_val else (dataset, None)
     video_len = int(max(dataset.episode_lengths))
     n_win, win_len = _window_shape(objective, batch_frames, horizon, video_len)
     pad = objective != "fp" and objective != "fp_action"
 
-    def buffer_of(ds, s):
-        return ds.window_buffer(batch_size=n_win, slice_len=min(win_len, video_len) if pad else win_len,
+    def buffer_of(ds, s, n=n_win):
+        return ds.window_buffer(batch_size=n, slice_len=min(win_len, video_len) if pad else win_len,
                                 pad=pad, seed=s)
 
-    buffer = buffer_of(train_ds, seed + start)
+    if world > 1:  # each rank its own videos and its share of the step's windows
+        shard = distributed.shard_batches(train_ds.episode_ids, train_ds.num_episodes, distributed.rank(), world)[0]
+        local_win = max(2 if objective == "tcn" else 1, n_win // world)
+        buffer = buffer_of(train_ds.select(shard), seed + start + 7919 * distributed.rank(), local_win)
+    else:
+        buffer = buffer_of(train_ds, seed + start)
+    forward = distributed.wrap_ddp(loss, device)
     val_buffer = buffer_of(val_ds, seed + 10_000) if val_ds else None
     val_set = [val_buffer.sample() for _ in range(val_batches)] if val_buffer is not None else []
     eval_every = eval_every or max(1, steps // 10)
     every = checkpoint_every or eval_every
 
     def validate() -> float:
+        if not main:  # rank 0 measures; every rank gets its value (and so stops at the same step)
+            return distributed.broadcast_object(None)
         if not val_set:
-            return math.nan
+            return distributed.broadcast_object(math.nan)
         was = loss.training
         loss.eval()
         with torch.no_grad():
-            value = sum(float(sum_losses(loss(b))) for b in val_set) / len(val_set)
+            value = sum(float(sum_losses(loss(b.to(device)))) for b in val_set) / len(val_set)
         loss.train(was)
-        return value
+        return distributed.broadcast_object(value)
 
     def levelled_off() -> bool:
         vals = [c[2] for c in curve if math.isfinite(c[2])]
@@ -228,7 +254,9 @@ def pretrain_encoder(
     stopped_early = False
     for step in bar:
         batch = buffer.sample()
-        out = loss(batch)
+        if device.type == "cuda":  # uint8 frames cross as uint8 (the encoder makes floats), from pinned memory
+            batch = batch.pin_memory().to(device, non_blocking=True)
+        out = forward(batch)
         total = sum_losses(out)
         optim.zero_grad(set_to_none=True)
         total.backward()
@@ -241,20 +269,22 @@ def pretrain_encoder(
         done_steps = step + 1
         evaluated = done_steps % eval_every == 0 or done_steps == steps
         if evaluated:
-            curve.append([done_steps, running, validate()])
+            curve.append([done_steps, distributed.all_reduce_mean({"train": running})["train"], validate()])
             candidates[done_steps] = {k: v.detach().clone() for k, v in encoder.state_dict().items()}
             candidates = _thin_candidates(candidates, num_candidates)
             stopped_early = done_steps < steps and levelled_off()
         finished = done_steps == steps or stopped_early
         if done_steps % every == 0 or finished:
-            save_checkpoint(ckpt_path, {"loss": loss}, {"optim": optim}, step=done_steps, history=history,
-                            curve=curve, candidates=candidates, done=finished, stopped_early=stopped_early,
-                            objective=objective)
+            rngs = distributed.gather_rng_states()
+            if main:
+                save_checkpoint(ckpt_path, {"loss": loss}, {"optim": optim}, step=done_steps, history=history,
+                                curve=curve, candidates=candidates, done=finished, stopped_early=stopped_early,
+                                objective=objective, **({"rng_ranks": rngs} if rngs is not None else {}))
         if stopped_early:
             log.info("%s: validation loss levelled off at step %d (patience %s)", desc, done_steps, patience)
             break
     encoder.eval()
-    fig = str(plot_pretraining_curve(curve, fig_path, title=desc)) if figure and curve else None
+    fig = str(plot_pretraining_curve(curve, fig_path, title=desc)) if figure and curve and main else None
     return encoder, {"final_loss": running, "steps": curve[-1][0] if curve else start, "wall_s": time.perf_counter() - t0,
                      "loaded": False, "stopped_early": stopped_early, "curve": curve, "candidates": candidates,
                      "figure": fig}
