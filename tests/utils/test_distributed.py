@@ -161,3 +161,35 @@ def test_study_encoder_pretraining_on_two_processes_shards_syncs_and_resumes(tmp
     w = [torch.load(tmp_path / "run" / f"weights_rank{r}.pt") for r in (0, 1)]
     assert _max_diff(*w) == 0.0
     assert [c[0] for c in ckpt["curve"]] == [2, 4, 6]
+
+
+def test_bf16_autocast_option_and_missing_cuda_is_named(tmp_path):
+    from tensordict import TensorDict
+
+    from torchrl_skills.studies.pretraining import pretrain_encoder
+    from torchrl_skills.utils.training import fit
+
+    class Probe(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(3, 1)
+            self.dtypes = []
+
+        def forward(self, td):
+            y = self.lin(td["x"])
+            self.dtypes.append(y.dtype)
+            return TensorDict({"loss_sq": y.float().pow(2).mean()}, [])
+
+    data = [TensorDict({"x": torch.ones(4, 3)}, [4])]
+    for bf16, want in ((False, torch.float32), (True, torch.bfloat16)):
+        net = Probe()
+        fit(net, torch.optim.SGD(net.parameters(), lr=0.1), lambda e: data, epochs=1, ckpt_dir=tmp_path / str(bf16),
+            modules={"net": net}, bf16=bf16)
+        assert net.dtypes == [want] and net.lin.weight.dtype == torch.float32
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="device='cuda' but this machine has no usable CUDA"):
+            fit(net, torch.optim.SGD(net.parameters(), lr=0.1), lambda e: data, epochs=1, ckpt_dir=tmp_path / "c",
+                modules={"net": net}, device="cuda")
+        with pytest.raises(ValueError, match="no usable CUDA"):
+            pretrain_encoder("vae", None, tmp_path / "e.pt", image_size=16, widths=(8,), blocks_per_stage=1,
+                             latent_dim=4, steps=1, batch_frames=2, device="cuda")

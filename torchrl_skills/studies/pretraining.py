@@ -167,7 +167,7 @@ def pretrain_encoder(
     from torchrl_skills import keys
     from torchrl_skills.modules import FitVidEncoder
     from torchrl_skills.utils import distributed
-    from torchrl_skills.utils.checkpoint import load_checkpoint, save_checkpoint, set_rng_state
+    from torchrl_skills.utils.checkpoint import check_device, load_checkpoint, save_checkpoint, set_rng_state
     from torchrl_skills.utils.run import seed_everything
     from torchrl_skills.utils.training import sum_losses
 
@@ -177,6 +177,7 @@ def pretrain_encoder(
         raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
     if patience is not None and patience < 1:
         raise ValueError(f"patience must be >= 1 or None, got {patience}")
+    check_device(device)  # a CUDA device on a machine without one: a one-line ValueError that names it
     world = distributed.init_distributed(device)  # 1 outside torchrun
     device = distributed.device_for_rank(device)
     main = distributed.is_main()

@@ -141,6 +141,8 @@ def fit(
         raise ValueError(f"fit: epochs must be >= 0, got {epochs}")
     if checkpoint_every < 1:
         raise ValueError(f"fit: checkpoint_every must be >= 1, got {checkpoint_every}")
+    if device is not None:
+        check_device(device)  # a CUDA device on a machine without one: a one-line ValueError that names it
     world = distributed.init_distributed(device)  # 1 (nothing to do) outside torchrun
     device = distributed.device_for_rank(device)
     main = distributed.is_main()
