@@ -22,18 +22,25 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torchrl.envs.utils import step_mdp  # noqa: E402
 
-LOOPS = ("inner _step", "rollout", "rollout_break", "step+step_mdp", "step_and_maybe_reset")
+LOOPS = ("inner _step", "evaluation loop", "rollout", "rollout_break", "step+step_mdp", "step_and_maybe_reset")
 
 
 def _load() -> str:
     return "load avg %.2f %.2f %.2f" % os.getloadavg()
 
 
-def _raw_steps(raw, actions: np.ndarray) -> tuple[float, np.ndarray]:
+def _raw_steps(raw, actions: np.ndarray, touch: torch.Tensor | None = None) -> tuple[float, np.ndarray]:
+    """Steps/s of MetaWorld's own step; with ``touch``, each step also indexes that torch tensor (one small torch op,
+    its result unused): the control that shows what any torch code between two physics steps costs the physics."""
     raw.reset()
     t = time.perf_counter()
-    for a in actions:
-        obs, *_ = raw.step(a)
+    if touch is None:
+        for a in actions:
+            obs, *_ = raw.step(a)
+    else:
+        for i, a in enumerate(actions):
+            touch[i]
+            obs, *_ = raw.step(a)
     return len(actions) / (time.perf_counter() - t), obs
 
 
@@ -56,6 +63,12 @@ def _env_steps(env, actions: torch.Tensor, loop: str) -> tuple[float, np.ndarray
         for a in actions:
             td.set("action", a)
             td = env.step_and_maybe_reset(td)[1]
+    elif loop == "evaluation loop":  # what rollout_episodes runs (torchrl_skills.evaluation.rollout._step_loop)
+        from torchrl_skills.evaluation.rollout import _step_loop
+
+        it = iter(actions)
+        _step_loop(env, lambda td: td.set("action", next(it)), len(actions), td=td,
+                   keep=[("next", "done"), ("next", "reward"), ("next", "success")])
     elif loop == "inner _step":  # our _step alone (MetaWorld step + building the output), no torchrl machinery
         for a in actions:
             td.set("action", a)
@@ -142,11 +155,12 @@ def main() -> None:
     env = MetaWorldWrapper(
         ALL_V3_ENVIRONMENTS[args.task](), tasks=[variation], cameras=(), horizon=args.steps + 1, seed=0
     )
-    rates = {name: [] for name in ("raw", *LOOPS)}
+    rates = {name: [] for name in ("raw", "raw + torch op", *LOOPS)}
     same = True
     for _ in range(args.rounds):
         rate, end_raw = _raw_steps(raw, actions)
         rates["raw"].append(rate)
+        rates["raw + torch op"].append(_raw_steps(raw, actions, touch=actions_t)[0])
         for loop in LOOPS:
             rate, end = _env_steps(env, actions_t, loop)
             rates[loop].append(rate)
@@ -154,10 +168,13 @@ def main() -> None:
     r = statistics.median(rates["raw"])
     print(f"[state only] {args.rounds} rounds x {args.steps} steps, same final state as raw: {same}; {_load()}")
     print(f"[state only] raw metaworld step(): {r:8.1f} steps/s  ({1e3 / r:.3f} ms/step)")
-    for loop in LOOPS:
+    for loop in ("raw + torch op", *LOOPS):
         e = statistics.median(rates[loop])
         overhead = statistics.median(100 * (a / b - 1) for a, b in zip(rates["raw"], rates[loop]))
         print(f"[state only] {loop:22s}: {e:8.1f} steps/s  ({1e3 / e:.3f} ms/step)  overhead {overhead:5.1f}%")
+    print("[state only] 'raw + torch op' is MetaWorld's own step with one torch tensor indexing (~1 us, result unused) "
+          "before each step: what any torch code between two physics steps costs the physics here (the floor of a "
+          "torch-based wrapper); 'evaluation loop' is what rollout_episodes runs")
     # the same loops with MetaWorld's step replaced by a stub returning a fixed step output: the wrapper's and
     # torchrl's own time per step (warm caches: a floor, far less noisy than a difference of two rates)
     fixed = env.base_env.step(actions[0])

@@ -88,3 +88,34 @@ def test_step_loop_runs_the_same_episodes_as_env_rollout(suite):
         for key in x.keys(True, True):
             if isinstance(x.get(key), torch.Tensor):
                 torch.testing.assert_close(x.get(key), y.get(key), msg=f"{suite} {key}")
+
+
+def test_step_loop_equals_env_rollout_for_a_recurrent_policy_with_transforms():
+    """The hand loop's step_mdp (which shares the instruction string instead of cloning it) moves the same entries as
+    env.rollout's for a TransformedEnv with InitTracker + an LSTM primer: the recurrent state is carried step to step."""
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torchrl.envs import InitTracker, TransformedEnv
+    from torchrl.modules import LSTMModule
+
+    from torchrl_skills.envs import make_env
+
+    torch.manual_seed(0)
+    lstm = LSTMModule(input_size=9, hidden_size=8, in_key=("observation", "state"), out_key="features")
+    head = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(8, 7), torch.nn.Tanh()), ["features"], ["action"])
+    policy = TensorDictSequential(lstm, head)
+    out = {}
+    for loop in ("step", "rollout"):
+        env = TransformedEnv(make_env("robosuite/Lift", cameras=(), seed=0, horizon=15), InitTracker())
+        env.append_transform(lstm.make_tensordict_primer())
+        try:
+            out[loop] = rollout_episodes(env, policy, 2, max_steps=15, seed=3, keep_data=True, loop=loop)
+        finally:
+            env.close()
+    a, b = out["step"], out["rollout"]
+    assert a.length.tolist() == b.length.tolist() == [15, 15]
+    for x, y in zip(a.data, b.data):
+        assert set(x.keys(True, True)) == set(y.keys(True, True))
+        for key in x.keys(True, True):
+            if isinstance(x.get(key), torch.Tensor):
+                torch.testing.assert_close(x.get(key), y.get(key), msg=str(key))
+        assert x.get(("next", "recurrent_state_h")).abs().sum() > 0

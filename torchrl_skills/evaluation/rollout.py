@@ -162,24 +162,75 @@ def _flag(td: TensorDictBase, key, shape) -> torch.Tensor:
     return torch.zeros(shape, dtype=torch.bool)
 
 
-def _step_loop(env, policy, max_steps: int) -> TensorDictBase:
+def _place(tree: dict, src: TensorDictBase, dst: TensorDictBase) -> TensorDictBase:
+    """torchrl's ``_StepMDP._grab_and_place`` for the keys of ``tree``, sharing non-tensor leaves (the instruction
+    string of every step) instead of cloning them."""
+    for key, sub in tree.items():
+        val = src._get_str(key, None)
+        if val is None:
+            continue
+        if sub is not None:
+            out = dst._get_str(key, None)
+            if out is None or out.batch_size != val.batch_size:
+                out = val.empty(batch_size=val.batch_size)
+            val = _place(sub, val, out)
+        dst._set_str(key, val, validated=True, inplace=False, non_blocking=False)
+    return dst
+
+
+def _lean_step_mdp(env):
+    """``env._step_mdp`` (torchrl's key-aware ``step_mdp``: the same keys move from ``"next"`` to the root) without its
+    per-step clone of non-tensor entries; falls back to it for lazy stacks or ``keep_other=False``."""
+    from tensordict import LazyStackedTensorDict
+
+    mdp = env._step_mdp
+    if not getattr(mdp, "keep_other", False) or not hasattr(mdp, "keys_from_next"):
+        return mdp
+
+    def step(td):
+        nxt = td._get_str("next", None)
+        if isinstance(td, LazyStackedTensorDict) or isinstance(nxt, LazyStackedTensorDict):
+            return mdp(td)
+        out = mdp._exclude(mdp.exclude_from_root, td, out=None)
+        return _place(mdp.keys_from_next, nxt, out if out is not None else td.empty())
+
+    return step
+
+
+def _step_loop(env, policy, max_steps: int, td: TensorDictBase | None = None, keep: Sequence | None = None) -> TensorDictBase:
     """One episode of an unbatched env, as ``env.rollout(max_steps, policy, break_when_any_done=True)`` runs it
-    (reset, then policy / step / step_mdp until done or ``max_steps``), without its per-step generic machinery."""
+    (reset, then policy / step / step_mdp until done or ``max_steps``), without its per-step generic machinery.
+
+    ``td``: start from this reset output instead of resetting (benchmarks time the steps only). ``keep``: the
+    entries to keep per step (e.g. ``("next", "done")``); the episode's ``[T]`` tensordict then holds only those
+    (the ones present), which saves a copy of every step and the stack of whole steps. ``None`` keeps everything.
+    """
+    from tensordict import TensorDict
     from torchrl.envs.utils import step_mdp
 
-    mdp = getattr(env, "_step_mdp", None) or (lambda t: step_mdp(t, keep_other=True))
-    td = env.reset()
+    mdp = _lean_step_mdp(env) if hasattr(env, "_step_mdp") else (lambda t: step_mdp(t, keep_other=True))
+    td = env.reset() if td is None else td
     steps = []
     for i in range(max_steps):
         td = policy(td) if policy is not None else env.rand_action(td)
         td = env.step(td)
         nxt = mdp(td)
-        steps.append(td.copy())
-        if i == max_steps - 1 or any(bool(v.any()) for k in ("done", "terminated", "truncated")
-                                     if (v := nxt.get(k, None)) is not None):
+        if keep is None:
+            steps.append(td.copy())
+        else:
+            steps.append({k: v for k in keep if (v := td.get(k, None)) is not None})
+        if i == max_steps - 1:
+            break
+        done = nxt.get("done", None)
+        if done is not None:  # torchrl sets done = terminated | truncated
+            if bool(done.any()):
+                break
+        elif any(bool(v.any()) for k in ("terminated", "truncated") if (v := nxt.get(k, None)) is not None):
             break
         td = nxt
-    return torch.stack(steps, 0)
+    if keep is None:
+        return torch.stack(steps, 0)
+    return TensorDict({k: torch.stack([s[k] for s in steps], 0) for k in steps[0]}, batch_size=[len(steps)])
 
 
 def rollout_episodes(
@@ -279,7 +330,11 @@ def rollout_episodes(
                     torch.manual_seed(episode_seeds[r])
                 try:
                     if loop == "step" and not batch:
-                        td = _step_loop(env, guard, max_steps)
+                        keep = None if keep_data else [
+                            k for k in (("next", keys.DONE), ("next", keys.REWARD), keys.DONE,
+                                        ("next",) + (success_key if isinstance(success_key, tuple) else (success_key,)),
+                                        success_key, record_key) if k is not None]
+                        td = _step_loop(env, guard, max_steps, keep=keep)
                     else:
                         td = env.rollout(
                             max_steps,
