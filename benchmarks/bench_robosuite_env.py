@@ -37,7 +37,7 @@ from torchrl_skills.envs.robosuite import RobosuiteEnv  # noqa: E402
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 #: how RobosuiteEnv is driven: name -> loop(env, td, actions) running len(actions) steps from a reset td
-LOOPS = ("rollout", "rollout_break", "step+step_mdp", "step_and_maybe_reset")
+LOOPS = ("evaluation loop", "rollout", "rollout_break", "step+step_mdp", "step_and_maybe_reset")
 SEED = 0
 
 
@@ -100,6 +100,10 @@ def time_ours(env, actions: torch.Tensor, loop: str = "rollout") -> tuple[float,
         for a in actions:
             td.set("action", a)
             _, td = env.step_and_maybe_reset(td)
+    elif loop == "evaluation loop":  # what rollout_episodes runs (torchrl_skills.evaluation.rollout._step_loop)
+        from torchrl_skills.evaluation.rollout import _step_loop
+
+        _step_loop(env, _policy(actions), n, td=td, keep=[("next", "done"), ("next", "reward"), ("next", "success")])
     else:
         raise ValueError(f"unknown loop {loop!r}; loops: {LOOPS}")
     return n / (time.perf_counter() - t0), np.asarray(env.raw_obs["robot0_eef_pos"])
