@@ -39,7 +39,7 @@ from torchrl_skills.modules.bc import BCModelConfig
 from torchrl_skills.recipes import finetune_prise, finetune_skills, pretrain_prise, pretrain_skills, train_bc
 from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model
 from torchrl_skills.utils import save_config
-from torchrl_skills.utils.training import DataConfig, EvalConfig, LogConfig, OptimConfig, PadObservation
+from torchrl_skills.utils.training import DataConfig, EvalConfig, LogConfig, OptimConfig, PadObservation, epoch_lines
 
 log = logging.getLogger(__name__)
 
@@ -460,20 +460,23 @@ def main(cfg: SkillsPipelineConfig) -> dict:
                 loss=copy.deepcopy(cfg.finetune_loss), optim=_optim(cfg.finetune, seed), eval=ev, log=logcfg,
                 method=label,
             )
-            out = finetune_skills.main(fc)
+            with epoch_lines(False):  # one line per cell (below); the epochs go to the log file
+                out = finetune_skills.main(fc)
         elif method == "prise":
             fp = finetune_prise.FinetunePriseConfig(
                 pretrained=str(run / "pretrain-prise" / f"seed{pseed}"), pretrained_epoch=pt, data=ft_data,
                 optim=_optim(cfg.prise_finetune, seed), eval=ev, log=logcfg, method=label,
             )
-            out = finetune_prise.main(fp)
+            with epoch_lines(False):  # one line per cell (below); the epochs go to the log file
+                out = finetune_prise.main(fp)
         else:
             tc = train_bc.TrainBCConfig(
                 stage="finetune", init_from=str(run / "pretrain-bc" / f"seed{pseed}") if method == "bc" else "",
                 init_epoch=pt if method == "bc" else 0, data=ft_data, model=copy.deepcopy(cfg.bc_model),
                 optim=_optim(cfg.finetune, seed), eval=ev, method=label, log=logcfg,
             )
-            out = train_bc.main(tc)
+            with epoch_lines(False):  # one line per cell (below); the epochs go to the log file
+                out = train_bc.main(tc)
         finetune_out[(seed, task, method, pt)] = out
         spent.add("finetune_eval_s", time.time() - t_cell)
         cell = ResultsTable.from_csv(out["results_csv"])

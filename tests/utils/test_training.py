@@ -193,3 +193,43 @@ def test_a_changed_config_is_refused_on_rerun(tmp_path):
         file_cfg = P.smoke()
         file_cfg.data.root, file_cfg.log.run_dir = cfg.data.root, str(tmp_path / "afile")
         P.main(file_cfg)
+
+
+def test_epoch_lines_off_sends_the_epoch_metrics_to_debug_only(tmp_path, caplog):
+    """A pipeline's cells print one line each: inside epoch_lines(False), fit logs no epoch at INFO."""
+    import logging
+
+    from torchrl_skills.utils.training import epoch_lines
+
+    with caplog.at_level(logging.DEBUG, logger="torchrl_skills"):
+        _run(tmp_path / "shown", 3)
+        shown = [r for r in caplog.records if " epoch " in r.getMessage()]
+        caplog.clear()
+        with epoch_lines(False):
+            _run(tmp_path / "quiet", 3)
+        quiet = [r for r in caplog.records if " epoch " in r.getMessage()]
+    assert {r.levelno for r in shown} == {logging.INFO} and len(shown) == 3
+    assert len(quiet) == 3 and {r.levelno for r in quiet} == {logging.DEBUG}
+
+
+def test_wandb_loggers_of_one_process_are_separate_runs_and_say_offline_once(tmp_path, monkeypatch, caplog):
+    """A pipeline makes one wandb logger per job: each must be its own run (wandb.init hands back an open run), and
+    the offline message reaches the terminal once."""
+    import logging
+
+    pytest.importorskip("wandb")
+    from torchrl_skills.utils import run
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setattr(run, "_WANDB_TOLD", False)
+    with caplog.at_level(logging.DEBUG, logger="torchrl_skills"):
+        a = run.make_logger("wandb", tmp_path / "a", "a")
+        dir_a = str(a.experiment.dir)
+        b = run.make_logger("wandb", tmp_path / "b", "b")
+        dir_b = str(b.experiment.dir)
+    import wandb
+
+    wandb.finish()
+    assert dir_a.startswith(str(tmp_path / "a")) and dir_b.startswith(str(tmp_path / "b"))
+    told = [r.levelno for r in caplog.records if "wandb is offline" in r.getMessage()]
+    assert told == [logging.INFO, logging.DEBUG]

@@ -17,6 +17,7 @@ import torch
 __all__ = ["seed_everything", "make_logger", "progress", "NullLogger"]
 
 log = logging.getLogger(__name__)
+_WANDB_TOLD = False  # the offline message goes to the terminal once per process
 
 
 def seed_everything(seed: int) -> None:
@@ -55,13 +56,20 @@ def make_logger(backend: str, run_dir: str | os.PathLike, exp_name: str, project
     if backend == "wandb":
         from torchrl.record.loggers import WandbLogger
 
+        import wandb
+
         offline = os.environ.get("WANDB_MODE", "offline") != "online"
         os.environ.setdefault("WANDB_SILENT", "true")
+        if wandb.run is not None:  # wandb.init would hand back the run still open in this process (a pipeline's last job)
+            wandb.finish()
         logger = WandbLogger(exp_name=exp_name, offline=offline, save_dir=str(run_dir), project=project, config=config)
         if offline:  # say where the files went and how to upload them
             where = getattr(getattr(getattr(logger, "experiment", None), "dir", None), "__str__", lambda: None)()
-            log.info("wandb is offline: its run files are under %s; upload them with `wandb sync %s/wandb/offline-run-*`"
-                     " (or set WANDB_MODE=online; log.backend=csv|none to skip wandb)", where or run_dir, run_dir)
+            global _WANDB_TOLD
+            log.log(logging.DEBUG if _WANDB_TOLD else logging.INFO,  # said once per process, then in the log file
+                    "wandb is offline: its run files are under %s; upload them with `wandb sync %s/wandb/offline-run-*`"
+                    " (or set WANDB_MODE=online; log.backend=csv|none to skip wandb)", where or run_dir, run_dir)
+            _WANDB_TOLD = True
         return logger
     raise ValueError(f"unknown logger backend {backend!r}; expected one of 'wandb', 'csv', 'none'")
 

@@ -29,6 +29,8 @@ Examples:
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import json
 import logging
 import math
@@ -49,7 +51,7 @@ from torchrl_skills.utils.run import NullLogger, progress, seed_everything
 __all__ = [
     "fit", "checkpoint_path", "sum_losses", "log_metrics",
     "DataConfig", "OptimConfig", "LogConfig", "EvalConfig", "open_demos", "epoch_batches",
-    "recurrent_env_transforms", "make_eval_env", "PadObservation", "evaluation_hook", "results_from_history",
+    "recurrent_env_transforms", "make_eval_env", "PadObservation", "evaluation_hook", "results_from_history", "epoch_lines",
     "resolve_checkpoint", "start_run", "fit_model", "load_model_checkpoint",
 ]
 
@@ -83,6 +85,20 @@ def log_metrics(logger, metrics: Mapping[str, Any], step: int, prefix: str = "")
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             continue
         logger.log_scalar(prefix + name, float(value), step=step)
+
+
+_EPOCH_LINES = contextvars.ContextVar("torchrl_skills_epoch_lines", default=True)
+
+
+@contextlib.contextmanager
+def epoch_lines(enabled: bool):
+    """Within the block, :func:`fit` logs its epoch metrics at INFO (``True``, the default) or only at DEBUG, i.e.
+    only to the run's log file (``False``: a pipeline's finetuning cells, which print one line per cell)."""
+    token = _EPOCH_LINES.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _EPOCH_LINES.reset(token)
 
 
 def fit(
@@ -225,7 +241,8 @@ def fit(
             if saving and extra:
                 ckpt = save()
         every = log_every or max(1, math.ceil(epochs / 10))
-        level = logging.INFO if (epoch % every == 0 or epoch == epochs or extra) else logging.DEBUG
+        shown = _EPOCH_LINES.get() and (epoch % every == 0 or epoch == epochs or extra)
+        level = logging.INFO if shown else logging.DEBUG
         log.log(level, "%s epoch %d/%d: %s", desc, epoch, epochs,
                 {k: round(v, 4) if isinstance(v, float) else v for k, v in metrics.items()})
     return {"history": history, "epoch": max(start, epochs), "resumed_from": resumed_from, "ckpt": ckpt}
