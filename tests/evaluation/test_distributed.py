@@ -154,3 +154,17 @@ def test_finetune_skills_with_two_eval_workers_equals_one(tmp_path, monkeypatch,
     for key in ("success_by_epoch", "rollout_segments"):
         assert out[1][key] == out[2][key], key
     assert out[1]["rollout_segments"]["mean_episode_length"] > 0
+
+
+def test_study_evaluate_policy_same_on_an_env_and_on_two_workers():
+    """The shift study's evaluate_policy: per-episode seeding on its env equals a 2-worker ShardedEvaluator, and the
+    old chained seeding is refused on workers (it cannot be sharded)."""
+    from torchrl_skills.studies.bc import evaluate_policy
+
+    policy = NoisyTracker()
+    one = evaluate_policy(policy, _toy_env(), episodes=10, max_steps=8, seed=4)
+    ev = ShardedEvaluator(_toy_env, workers=2)
+    two = evaluate_policy(policy, ev, episodes=10, max_steps=8, seed=4)
+    assert one["successes"] == two["successes"] and 0 < sum(one["successes"]) < 10
+    with pytest.raises(ValueError, match="seeds every episode by its index"):
+        evaluate_policy(policy, ev, episodes=2, max_steps=8, seed=4, seeding="chained")
