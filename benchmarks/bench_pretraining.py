@@ -53,9 +53,10 @@ def _frames_per_step(objective: str, B: int, T: int, tcn_per_video: int) -> int:
 
 def _time_steps(loss, td, steps: int) -> float:
     opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    from torchrl_skills.utils.training import sum_losses
+
     def one():
-        out = loss(td)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        total = sum_losses(loss(td))
         opt.zero_grad()
         total.backward()
         opt.step()

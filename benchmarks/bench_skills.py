@@ -56,6 +56,21 @@ IMAGE_SIZE = {"cpu": 64, "paper": 128, "tiny": 16}
 TRAIN_BATCH = {"cpu": (3, 100), "paper": (1, 32), "tiny": (2, 6)}
 
 
+def _adam_step(loss, td, lr: float = 3e-4):
+    """One training step of ``loss`` on ``td`` (forward, backward of the summed ``loss_*`` terms, Adam), as a closure."""
+    from torchrl_skills.utils.training import sum_losses
+
+    opt = torch.optim.Adam(loss.parameters(), lr=lr)
+
+    def step():
+        total = sum_losses(loss(td))
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+
+    return step
+
+
 def _timeit(fn, repeats: int) -> float:
     """Best-of-``repeats`` wall time of one call (robust to other jobs on a shared machine)."""
     fn()
@@ -119,14 +134,7 @@ def bench_training(size: str, repeats: int) -> dict:
     B, T = TRAIN_BATCH[size]
     td = tiny_skill_batch(B, T, config=cfg, image_size=IMAGE_SIZE[size])
     loss = ParameterizedSkillLoss.from_model(model)
-    opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
-
-    def step():
-        out = loss(td)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad()
-        total.backward()
-        opt.step()
+    step = _adam_step(loss, td)
 
     dt = _timeit(step, repeats)
     n_params = sum(p.numel() for p in model.parameters())
@@ -222,19 +230,13 @@ def bench_vs_reference(size: str, batch: tuple[int, int], repeats: int, profile:
     B, T = batch
     td = tiny_skill_batch(B, T, config=cfg)
     loss = ParameterizedSkillLoss.from_model(model)
-    opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
     fdim = model.encoder.feature_dim
     ref = RefDEPSStep(cfg, fdim)
     ref_opt = torch.optim.Adam(ref.parameters(), lr=3e-4)
     feat = torch.randn(B, T, fdim)
     state, action, mask = td[keys.STATE], td[keys.ACTION], td[keys.MASK]
 
-    def ours():
-        out = loss(td)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad()
-        total.backward()
-        opt.step()
+    ours = _adam_step(loss, td)
 
     def reference():
         total = ref(feat, state, action, mask)
