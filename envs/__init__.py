@@ -1,4 +1,4 @@
-"""Simulator layer: robosuite and MetaWorld as TorchRL envs, shift knobs, transforms, task registry.
+"""Simulator layer: robosuite, MetaWorld and LIBERO as TorchRL envs, shift knobs, transforms, task registry.
 
 Installed as ``torchrl_skills.envs``. Importing this package does not import a simulator (each wrapper
 imports its simulator when it is built), but it selects a headless OpenGL backend (``MUJOCO_GL=egl``
@@ -21,6 +21,13 @@ from torchrl_skills.envs.metaworld import (  # noqa: E402
 )
 from torchrl_skills.envs.collect import collect_dataset, collect_episodes, rollout_episode  # noqa: E402
 from torchrl_skills.envs.experts import ExpertVariation, make_expert, supported_tasks  # noqa: E402
+from torchrl_skills.envs.libero import (  # noqa: E402  (LIBERO itself is imported when an env is built)
+    LiberoEnv,
+    libero_available,
+    libero_protocol_episodes,
+    libero_task_names,
+    make_libero_env,
+)
 
 __all__ = [
     "RobosuiteEnv",
@@ -51,4 +58,9 @@ __all__ = [
     "collect_episodes",
     "collect_dataset",
     "rollout_episode",
+    "LiberoEnv",
+    "make_libero_env",
+    "libero_available",
+    "libero_protocol_episodes",
+    "libero_task_names",
 ]

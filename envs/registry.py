@@ -18,6 +18,13 @@ combination is new. A variation runs in a robosuite env (``TaskSpec.env_name`` i
 :data:`PAPER_A_SUITE` lists them by split. ``robosuite/Door`` has no expert (and no object-state slots: it is
 built with ``object_state_layout="raw"``); it is ``"train"``. MetaWorld follows ML10's train / test classes.
 
+**LIBERO** (``"libero/<suite>/<task>"``, e.g. ``"libero/libero_90/KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet"``):
+every task of LIBERO's five suites and of LIBERO-PRO's perturbed suites, with its language, from a static table
+(``torchrl_skills.envs._libero_tasks``), registered the first time a ``libero/`` name or the ``"libero"`` suite is
+asked for. ``TaskSpec.suite`` is ``"libero"``, ``splits`` is the LIBERO suite: ``list_tasks(suite="libero",
+split="libero_90")``. Building one needs the LIBERO profile (:mod:`torchrl_skills.envs.libero`); without it
+:func:`make_env` raises an ImportError that gives the install command.
+
 Examples:
     >>> spec = get_task("robosuite/Lift")
     >>> spec.env_name, spec.horizon, spec.language_instruction
@@ -113,6 +120,7 @@ PAPER_A_SUITE: dict[str, list[str]] = {
 }
 
 _metaworld_loaded = False
+_libero_loaded = False
 
 
 def register_task(spec: TaskSpec, *, overwrite: bool = False) -> TaskSpec:
@@ -149,6 +157,20 @@ def _load_metaworld() -> None:
             TASKS[spec.name] = spec
 
 
+def _load_libero() -> None:
+    """Register the LIBERO / LIBERO-PRO specs once (a static table: LIBERO itself is not imported)."""
+    global _libero_loaded
+    if _libero_loaded:
+        return
+    _load_metaworld()  # keep registration order (and task_index) independent of which suite is asked for first
+    _libero_loaded = True
+    from torchrl_skills.envs.libero import libero_task_specs
+
+    for spec in libero_task_specs():
+        if spec.name not in TASKS:
+            TASKS[spec.name] = spec
+
+
 def get_task(name: str) -> TaskSpec:
     """The spec of a registered task.
 
@@ -165,15 +187,23 @@ def get_task(name: str) -> TaskSpec:
     _load_metaworld()
     if name in TASKS:
         return TASKS[name]
-    raise ValueError(f"unknown task {name!r}; registered tasks: {list(TASKS)}")
+    if name.startswith("libero/"):
+        _load_libero()
+        if name in TASKS:
+            return TASKS[name]
+        suites = sorted({s.splits[0] for s in TASKS.values() if s.suite == "libero"})
+        raise ValueError(f"unknown LIBERO task {name!r}: names are 'libero/<suite>/<task>', suites {suites}; "
+                         "list_tasks(suite='libero', split='<suite>') lists the tasks of one")
+    raise ValueError(f"unknown task {name!r}; registered tasks: {[n for n in TASKS if not n.startswith('libero/')]} "
+                     "and the LIBERO tasks of list_tasks(suite='libero')")
 
 
 def list_tasks(suite: str | None = None, split: str | None = None, *, with_expert: bool = False) -> list[TaskSpec]:
     """Registered tasks, optionally filtered by suite and split, in registration order.
 
     Args:
-        suite: ``"robosuite"``, ``"metaworld"`` or None (all).
-        split: ``"train"``, ``"test"``, ... or None (all).
+        suite: ``"robosuite"``, ``"metaworld"``, ``"libero"`` or None (all).
+        split: ``"train"``, ``"test"``, ... (LIBERO: the LIBERO suite, ``"libero_90"``, ...) or None (all).
 
     Keyword Args:
         with_expert: keep only the tasks that have a scripted expert
@@ -185,6 +215,8 @@ def list_tasks(suite: str | None = None, split: str | None = None, *, with_exper
     """
     if suite != "robosuite":
         _load_metaworld()
+    if suite in (None, "libero"):
+        _load_libero()
     suites = {s.suite for s in TASKS.values()}
     if suite is not None and suite not in suites and suite not in ("robosuite", "metaworld"):
         raise ValueError(f"unknown suite {suite!r}; valid suites: {sorted(suites)}")

@@ -154,7 +154,31 @@ def _import_robosuite():
     quiet_robosuite_logs()
     import robosuite
 
+    check_robosuite_version(robosuite)
     return robosuite
+
+
+#: the robosuite releases these envs run on (the project's pin is 1.5.2).
+SUPPORTED_ROBOSUITE = "1.5"
+
+
+def check_robosuite_version(robosuite) -> None:
+    """Raise a clear error when the imported robosuite is not 1.5.x.
+
+    The LIBERO profile (:mod:`torchrl_skills.envs.libero`) puts robosuite 1.4.0 first on ``PYTHONPATH``; in such a
+    process robosuite's 1.5 API (composite controllers, ``env.rng``, ...) is missing and these envs cannot work.
+
+    Raises:
+        ImportError: another robosuite version is imported.
+    """
+    version = str(getattr(robosuite, "__version__", "unknown"))
+    if version.split(".")[:2] != SUPPORTED_ROBOSUITE.split("."):
+        raise ImportError(
+            f"torchrl_skills.envs.robosuite needs robosuite {SUPPORTED_ROBOSUITE}.x, but robosuite {version} is imported "
+            f"(from {getattr(robosuite, '__file__', '?')}). This process runs the LIBERO profile (robosuite 1.4.0 first "
+            "on PYTHONPATH, scripts/with_libero.sh): build LIBERO tasks here (make_env('libero/...')) and robosuite "
+            "tasks in a process without it."
+        )
 
 
 def camera_keys(cameras: Sequence[str], image_keys: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -321,8 +345,10 @@ class RobosuiteWrapper(FastStepMixin, _EnvWrapper):
     def _check_kwargs(self, kwargs: dict):
         if "env" not in kwargs:
             raise TypeError("RobosuiteWrapper needs a robosuite env: RobosuiteWrapper(robosuite.make(...)), or use RobosuiteEnv")
+        import robosuite
         from robosuite.environments.base import MujocoEnv
 
+        check_robosuite_version(robosuite)
         if not isinstance(kwargs["env"], MujocoEnv):
             raise TypeError(f"RobosuiteWrapper expects a robosuite MujocoEnv, got {type(kwargs['env']).__name__}")
 
