@@ -179,3 +179,23 @@ def test_robosuite_15_envs_refuse_to_build_in_the_libero_profile():
 
     with pytest.raises(ImportError, match=r"needs robosuite 1\.5\.x, but robosuite 1\.4\.0 is imported"):
         RobosuiteEnv("Lift", cameras=())
+
+
+def test_libero_path_variable_without_the_script():
+    """TORCHRL_SKILLS_LIBERO_PATH alone (no PYTHONPATH) makes LIBERO importable, unless robosuite 1.5 came first."""
+    import importlib.util
+    import os
+    import subprocess
+    import sys
+
+    path = os.path.dirname(os.path.dirname(importlib.util.find_spec("libero").origin))  # the profile's folder
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update(OMP_NUM_THREADS="1", TORCHRL_SKILLS_LIBERO_PATH=path)
+    code = ("from torchrl_skills.envs.libero import _require_libero; b = _require_libero(); import robosuite; "
+            "print(robosuite.__version__, len(b.get_benchmark_dict()['libero_90']().get_task_names()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "1.4.0 90"
+    code = "import robosuite; from torchrl_skills.envs.libero import _require_libero; _require_libero()"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode != 0 and "robosuite 1.5.2 is already imported" in out.stderr, out.stderr[-2000:]
