@@ -168,3 +168,14 @@ def test_study_evaluate_policy_same_on_an_env_and_on_two_workers():
     assert one["successes"] == two["successes"] and 0 < sum(one["successes"]) < 10
     with pytest.raises(ValueError, match="seeds every episode by its index"):
         evaluate_policy(policy, ev, episodes=2, max_steps=8, seed=4, seeding="chained")
+
+
+def test_offset_seeding_gives_episode_i_the_seed_s_plus_i_on_any_split():
+    """seeding='offset' (LIBERO's protocol: set_seed(s) starts from init state s mod 50): seeds s + i, sharded = serial."""
+    policy = NoisyTracker()
+    serial = ShardedEvaluator(_toy_env).evaluate(policy, 6, seed=0, max_steps=8, deterministic=False, seeding="offset")
+    sharded = ShardedEvaluator(_toy_env, workers=2).evaluate(policy, 6, seed=0, max_steps=8, deterministic=False,
+                                                             seeding="offset")
+    assert serial.seeds == list(range(6)) and _records(sharded) == _records(serial)
+    with pytest.raises(ValueError, match="seeding must be one of"):
+        ShardedEvaluator(_toy_env, workers=2).evaluate(policy, 2, seed=0, max_steps=8, seeding="index")

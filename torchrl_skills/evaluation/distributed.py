@@ -52,7 +52,7 @@ import torch
 from torchrl_skills import keys
 from torchrl_skills.evaluation.rollout import RolloutResult, rollout_episodes
 
-__all__ = ["ShardedEvaluator", "BACKENDS", "episode_seeds", "ignore_policy", "shard_indices", "merge_shards"]
+__all__ = ["ShardedEvaluator", "BACKENDS", "SEEDINGS", "episode_seeds", "ignore_policy", "shard_indices", "merge_shards"]
 
 log = logging.getLogger(__name__)
 
@@ -60,10 +60,22 @@ log = logging.getLogger(__name__)
 BACKENDS = ("serial", "process", "ray")
 
 
-def episode_seeds(seed: int, indices: Sequence[int]) -> list[int]:
-    """The start seed of each episode index of an evaluation seeded ``seed`` (independent of the split)."""
+#: How episode i's seed derives from the evaluation's seed s.
+SEEDINGS = ("hashed", "offset")
+
+
+def episode_seeds(seed: int, indices: Sequence[int], seeding: str = "hashed") -> list[int]:
+    """The start seed of each episode index of an evaluation seeded ``seed`` (independent of the split).
+
+    ``"hashed"``: ``episode_seed(seed, i)`` (unrelated seeds for nearby indices); ``"offset"``: ``seed + i``, for envs
+    whose seed *is* the episode's index, e.g. LIBERO's protocol (``set_seed(s)`` starts from init state s mod 50).
+    """
     from torchrl_skills.envs.experts.base import episode_seed
 
+    if seeding == "offset":
+        return [int(seed) + int(i) for i in indices]
+    if seeding != "hashed":
+        raise ValueError(f"seeding must be one of {SEEDINGS}, got {seeding!r}")
     return [episode_seed(int(seed), int(i)) for i in indices]
 
 
@@ -131,9 +143,9 @@ def _run_shard(env_blob: bytes, env_key: str, policy_blob: bytes, policy_key: st
     env = _WORKER_ENVS.get(key)
     if env is None or getattr(env, "is_closed", False):
         env = _WORKER_ENVS[key] = make_env(policy)
-    seeds = episode_seeds(seed, indices)
     options = dict(options)
     keep_key = options.pop("keep_key", None)
+    seeds = episode_seeds(seed, indices, options.pop("seeding", "hashed"))
     res = rollout_episodes(env, policy, len(indices), episode_seeds=seeds, make_env=lambda: make_env(policy),
                            keep_data=keep_key is not None, **options)
     return {"pid": os.getpid(), "episodes": [
@@ -220,10 +232,11 @@ class ShardedEvaluator:
 
     def evaluate(self, policy, num_episodes: int, *, seed: int, max_steps: int, deterministic: bool = True,
                  success_key=keys.SUCCESS, max_consecutive_faults: int = 5, progress_bar: bool = False,
-                 keep_key=None) -> RolloutResult:
+                 keep_key=None, seeding: str = "hashed") -> RolloutResult:
         """Run episodes ``0..num_episodes-1`` (episode i from ``episode_seed(seed, i)``); results in index order.
 
         ``keep_key``: also return that entry's per-step values (e.g. ``keys.SKILL_INDEX``), as ``data``.
+        ``seeding``: how episode i's seed derives from ``seed`` (:func:`episode_seeds`; ``"offset"`` = ``seed + i``).
 
         Returns:
             :class:`RolloutResult` with ``seeds`` filled (no frames: keep those with :func:`rollout_episodes` in
@@ -238,7 +251,7 @@ class ShardedEvaluator:
             if self._env is None or self._env.is_closed or self._env_key != _architecture(policy):
                 self.close()
                 self._env, self._env_key = self.make_env(policy), _architecture(policy)
-            seeds = episode_seeds(seed, range(num_episodes))
+            seeds = episode_seeds(seed, range(num_episodes), seeding)
             res = rollout_episodes(self._env, policy, num_episodes, episode_seeds=seeds, progress_bar=progress_bar,
                                    make_env=lambda: self.make_env(policy), keep_data=keep_key is not None, **options)
             self.last_workers = {os.getpid(): num_episodes}
@@ -255,7 +268,9 @@ class ShardedEvaluator:
         shards = shard_indices(num_episodes, self.workers, self.per_worker)
         start = time.perf_counter()
         run = self._run_ray if self.backend == "ray" else self._run_processes
-        parts = run(shards, env_blob, env_key, policy_blob, policy_key, int(seed), dict(options, keep_key=keep_key))
+        episode_seeds(seed, [], seeding)  # validates the name here, not in a worker
+        parts = run(shards, env_blob, env_key, policy_blob, policy_key, int(seed),
+                    dict(options, keep_key=keep_key, seeding=seeding))
         self.last_workers = {}
         for p in parts:
             self.last_workers[p["pid"]] = self.last_workers.get(p["pid"], 0) + len(p["episodes"])
