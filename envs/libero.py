@@ -71,6 +71,8 @@ from tensordict import TensorDictBase
 from torchrl.data.tensor_specs import Unbounded
 from torchrl.envs.libs import libero as _torchrl_libero
 
+from torchrl_skills import keys
+
 __all__ = [
     "LiberoEnv",
     "make_libero_env",
@@ -86,6 +88,8 @@ __all__ = [
     "IMAGE_FLIPS",
     "INIT_STATE_INDEX_KEY",
     "INSTALL_HINT",
+    "PAPER_A_LIBERO_HELDOUT",
+    "paper_a_libero_split",
 ]
 
 log = logging.getLogger(__name__)
@@ -138,6 +142,38 @@ class LiberoProtocol:
 
 #: Paper A's protocol (Appendix B / the reference code's ``env/libero_rollout.py``).
 PROTOCOL = LiberoProtocol()
+
+
+#: Paper A's 10 held-out LIBERO-90 tasks (its Appendix B, Table 2: "Descriptions of Tasks in the Test Set"), as
+#: LIBERO-90 task names; they are LIBERO-90's tasks 80-89, the reference code's finetuning tasks. The other 80 tasks
+#: are the pretraining tasks (:func:`paper_a_libero_split`).
+PAPER_A_LIBERO_HELDOUT = (
+    "STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_right_compartment_of_the_caddy",
+    "STUDY_SCENE3_pick_up_the_book_and_place_it_in_the_front_compartment_of_the_caddy",
+    "STUDY_SCENE3_pick_up_the_book_and_place_it_in_the_left_compartment_of_the_caddy",
+    "STUDY_SCENE3_pick_up_the_book_and_place_it_in_the_right_compartment_of_the_caddy",
+    "STUDY_SCENE3_pick_up_the_red_mug_and_place_it_to_the_right_of_the_caddy",
+    "STUDY_SCENE3_pick_up_the_white_mug_and_place_it_to_the_right_of_the_caddy",
+    "STUDY_SCENE4_pick_up_the_book_in_the_middle_and_place_it_on_the_cabinet_shelf",
+    "STUDY_SCENE4_pick_up_the_book_on_the_left_and_place_it_on_top_of_the_shelf",
+    "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_on_the_cabinet_shelf",
+    "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf",
+)
+
+
+def paper_a_libero_split() -> tuple[list[str], list[str]]:
+    """Paper A's LIBERO-90 split as task names (no LIBERO import): ``(pretraining tasks, held-out tasks)``, 80 + 10,
+    each in the benchmark's order. The names are the tasks' names in a dataset imported with
+    :func:`~torchrl_skills.data.import_libero` (the file name minus ``_demo``); the env of a task is
+    ``make_env("libero/libero_90/<name>")``.
+
+    Examples:
+        >>> train, heldout = paper_a_libero_split()
+        >>> len(train), len(heldout), heldout[0] == PAPER_A_LIBERO_HELDOUT[0]
+        (80, 10, True)
+    """
+    names = libero_task_names("libero_90")
+    return [n for n in names if n not in PAPER_A_LIBERO_HELDOUT], [n for n in names if n in PAPER_A_LIBERO_HELDOUT]
 
 
 def libero_protocol_episodes(rollouts: int = PROTOCOL.rollouts, *, first: int = 0) -> dict[str, Any]:
@@ -274,6 +310,8 @@ class LiberoEnv(_torchrl_libero.LiberoEnv):
             ``"random"`` or ``"fixed"`` (``init_state_id=``), as torchrl's.
         init_states: ``[N, D]`` simulator states; default the benchmark's ``get_task_init_states(task_id)``.
         state_keys: robosuite obs concatenated into ``("observation", "state")``.
+        task_id_value: adds an int64 ``"task_id"`` entry of shape ``(1,)`` with this value (a model's task index,
+            e.g. the task's id in the demo dataset it was trained on); None (default) adds none.
         **kwargs: torchrl's ``LiberoEnv`` arguments (``env_kwargs=``, ``group_repeats=``, ``device=``, ...).
 
     Raises:
@@ -295,6 +333,7 @@ class LiberoEnv(_torchrl_libero.LiberoEnv):
         init_state_mode: str = "cycle",
         init_states: np.ndarray | None = None,
         state_keys: Sequence[str] = LIBERO_ENV_STATE_KEYS,
+        task_id_value: int | None = None,
         **kwargs,
     ):
         if task_suite is None or task_id is None:
@@ -312,6 +351,7 @@ class LiberoEnv(_torchrl_libero.LiberoEnv):
             _require_libero()
         self.image_flip = image_flip
         self.settle_action = settle_action
+        self.task_id_value = None if task_id_value is None else int(task_id_value)
         for name in ("camera_height", "camera_width", "flip_image", "proprio_keys"):
             if name in kwargs:
                 raise TypeError(f"LiberoEnv sets {name} itself; use image_size= / image_flip= / state_keys=")
@@ -339,12 +379,16 @@ class LiberoEnv(_torchrl_libero.LiberoEnv):
     def _make_specs(self, env) -> None:
         super()._make_specs(env)
         self.observation_spec[INIT_STATE_INDEX_KEY] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
+        if self.task_id_value is not None:
+            self.observation_spec[keys.TASK_ID] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
 
     def _read_obs(self, obs: dict, *, success: bool) -> TensorDictBase:
         out = super()._read_obs(obs, success=success)
         index = self._current_init_state_index
         out[INIT_STATE_INDEX_KEY] = torch.tensor([-1 if index is None else index], dtype=torch.int64,
                                                  device=self.device)
+        if self.task_id_value is not None:
+            out[keys.TASK_ID] = torch.tensor([self.task_id_value], dtype=torch.int64, device=self.device)
         return out
 
     def _set_seed(self, seed: int | None) -> None:

@@ -32,6 +32,7 @@ JOBS = {
     "pretrain-prise": "pretrain_prise",
     "finetune-prise": "finetune_prise",
     "task-prediction": "task_prediction",
+    "eval": "evaluate",
     "verify": "verify",
 }
 
@@ -73,6 +74,7 @@ COMMON_ALIASES = {
                                               "prise_pretrain.num_threads", "prise_finetune.num_threads")},
     "study-shift": {"log.run_dir": "run_dir", "log.backend": "logger", "optim.num_threads": "threads"},
     "collect-demos": {"log.backend": "logger"},
+    "eval": {"log.run_dir": "run_dir", "optim.num_threads": "num_threads"},
 }
 
 
