@@ -144,7 +144,49 @@ def paper() -> PretrainSkillsConfig:
     )
 
 
-PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
+#: LIBERO-90 has 90 tasks: a dataset imported from all of its files has a 90-row task table (the task id input)
+LIBERO_90_TASKS = 90
+#: demos 0-44 of each task train, 45-49 are Paper A's validation demos (its Appendix A; not read by the presets)
+LIBERO_TRAIN_DEMOS = 45
+
+
+def libero90() -> PretrainSkillsConfig:
+    """Paper A on LIBERO-90 (GPU): its 80 pretraining tasks (all but Appendix B's 10), demos 0-44 of each, two 128²
+    cameras with ResNet-18, 1024-wide nets, K = 10, Z = 2, 20 epochs of batch 3 at lr 3e-4, a checkpoint every 5.
+    data.root is a dataset imported from the LIBERO-90 HDF5 files with import_libero (docs/libero.md)."""
+    from torchrl_skills.envs.libero import paper_a_libero_split
+
+    train, _ = paper_a_libero_split()
+    return PretrainSkillsConfig(
+        data=DataConfig(root="runs/libero90/demos", tasks=train, num_demos=LIBERO_TRAIN_DEMOS, batch_size=3),
+        model=_model_config(num_tasks=LIBERO_90_TASKS),
+        optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        log=LogConfig(run_dir="runs/libero90/pretrain-skills"),
+    )
+
+
+def _libero_smoke_model(num_tasks: int = LIBERO_90_TASKS):
+    """The libero-smoke skill model: both 128² cameras through the small conv encoder, the 9-d state, a task id,
+    K = 3, Z = 2, widths 16 (the LIBERO keys and shapes of libero90, at CPU size)."""
+    return _model_config(
+        num_skills=3, param_dim=2, camera="conv", camera_dim=8, state_dim=9, object_state_dim=0, num_tasks=num_tasks,
+        task_embed_dim=4, q_hidden=16, q_layers=1, q_head_hidden=(16,), prior_hidden=16, prior_layers=1,
+        prior_head_hidden=(16,), lstm_hidden=16, markov_w_hidden=16, compression_hidden=(16,), subpolicy_mlp=(16,),
+        n_components=1,
+    )
+
+
+def libero_smoke() -> PretrainSkillsConfig:
+    """Seconds on CPU: libero90's inputs (two 128² cameras, 9-d state, task id) with a tiny conv model, 2 epochs on
+    every task of runs/libero-smoke/demos (an import_libero dataset; tests import generated LIBERO files)."""
+    return PretrainSkillsConfig(
+        data=DataConfig(root="runs/libero-smoke/demos", batch_size=2), model=_libero_smoke_model(),
+        optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1, num_threads=1),
+        log=LogConfig(run_dir="runs/libero-smoke/pretrain-skills", backend="none"), segmentation_demos=0,
+    )
+
+
+PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper, "libero90": libero90, "libero-smoke": libero_smoke}
 
 
 def _check_task_ids(ds, num_tasks: int, where: str) -> None:

@@ -108,7 +108,41 @@ def paper() -> TrainBCConfig:
     )
 
 
-PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
+def libero90() -> TrainBCConfig:
+    """Paper A's multitask BC on LIBERO-90 (GPU): the 80 pretraining tasks (all but Appendix B's 10), demos 0-44,
+    ResNet-18 on two 128² cameras, LSTM 1024, GMM head, 20 epochs of batch 3 at lr 3e-4 (an import_libero dataset,
+    docs/libero.md). stage=finetune: data.tasks=[<held-out task>] data.batch_size=2 init_from=...; its epochs are
+    evaluated with `torchrl-skills eval --preset libero90` (eval.every=0 here: the in-job evaluation builds
+    robosuite / MetaWorld envs only)."""
+    from torchrl_skills.envs.libero import paper_a_libero_split
+    from torchrl_skills.recipes.pretrain_skills import LIBERO_90_TASKS, LIBERO_TRAIN_DEMOS
+
+    train, heldout = paper_a_libero_split()
+    return TrainBCConfig(
+        data=DataConfig(root="runs/libero90/demos", tasks=train, num_demos=LIBERO_TRAIN_DEMOS, batch_size=3),
+        model=BCModelConfig(num_tasks=LIBERO_90_TASKS),
+        optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        eval=EvalConfig(task=f"libero/libero_90/{heldout[0]}", dataset_task=heldout[0], num_rollouts=20, max_steps=600,
+                        image_size=128, every=0),
+        log=LogConfig(run_dir="runs/libero90/bc"),
+    )
+
+
+def libero_smoke() -> TrainBCConfig:
+    """Seconds on CPU: libero90's inputs (two 128² cameras, 9-d state, task id) with a tiny conv LSTM policy, 2
+    epochs on every task of runs/libero-smoke/demos."""
+    from torchrl_skills.recipes.pretrain_skills import LIBERO_90_TASKS
+
+    return TrainBCConfig(
+        data=DataConfig(root="runs/libero-smoke/demos", batch_size=2),
+        model=BCModelConfig(camera="conv", camera_dim=8, state_dim=9, num_tasks=LIBERO_90_TASKS, task_embed_dim=4,
+                            lstm_hidden=16, head_hidden=(16,), n_components=1),
+        optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1, num_threads=1),
+        log=LogConfig(run_dir="runs/libero-smoke/bc", backend="none"),
+    )
+
+
+PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper, "libero90": libero90, "libero-smoke": libero_smoke}
 
 
 def load_bc_model(path, epoch: int = 0, device="cpu"):
