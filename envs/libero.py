@@ -362,6 +362,12 @@ class LiberoEnv(_torchrl_libero.LiberoEnv):
             init_states=init_states, **kwargs,
         )
 
+    def _build_env(self, *args, **kwargs):
+        # torchrl builds the benchmark suite again, and LIBERO prints its task order on stdout at every build: a
+        # job's stdout must stay its JSON summary
+        with contextlib.redirect_stdout(io.StringIO()):
+            return super()._build_env(*args, **kwargs)
+
     @property
     def _dummy_action(self) -> np.ndarray:
         action = np.zeros(self._action_dim, dtype=np.float64)
