@@ -267,23 +267,11 @@ def make_task_env(task: str, cameras: tuple, image_size: int, max_steps: int, ob
     """The evaluation env of one registry task with the policy's recurrent transforms (picklable through
     :func:`functools.partial`). robosuite / MetaWorld: :func:`~torchrl_skills.utils.training.make_eval_env`; LIBERO:
     :class:`~torchrl_skills.envs.libero.LiberoEnv` with the protocol's settle steps, ``max_steps`` and the task id."""
-    from torchrl_skills.envs.registry import get_task, make_env
-    from torchrl_skills.utils.training import EvalConfig, PadObservation, make_eval_env, recurrent_env_transforms
+    from torchrl_skills.utils.training import EvalConfig, make_eval_env
 
-    if get_task(task).suite != "libero":
-        ev = EvalConfig(task=task, num_rollouts=1, max_steps=max_steps, cameras=list(cameras), image_size=image_size,
-                        object_state_dim=object_state_dim, seed=seed)
-        return make_eval_env(ev, policy, task_id=task_id)
-    from torchrl.envs import TransformedEnv
-
-    if object_state_dim:
-        raise ValueError(f"{task}: LIBERO envs have no object_state, but the model reads {object_state_dim} dims of it")
-    wrist = "robot0_eye_in_hand" if "robot0_eye_in_hand" in cameras else None
-    env = TransformedEnv(make_env(task, image_size=image_size, wrist_camera=wrist, max_episode_steps=max_steps,
-                                  task_id_value=task_id))
-    for t in recurrent_env_transforms(policy):
-        env.append_transform(t)
-    return env
+    ev = EvalConfig(task=task, num_rollouts=1, max_steps=max_steps, cameras=list(cameras), image_size=image_size,
+                    object_state_dim=object_state_dim, seed=seed)
+    return make_eval_env(ev, policy, task_id=task_id)
 
 
 # ---------------------------------------------------------------------------- the job

@@ -361,8 +361,12 @@ class EvalConfig:
     """Where workers > 1 run: 'process' (local processes) or 'ray' (a local Ray instance, or ray_address)."""
     ray_address: str = ""
     """The Ray cluster to join with backend=ray ('' = start a local one)."""
+    seeding: str = "hashed"
+    """Rollout i's seed: 'hashed' (a hash of (seed, i)) or 'offset' (seed + i: LIBERO's init state i mod 50)."""
 
     def __post_init__(self):
+        if self.seeding not in ("hashed", "offset"):
+            raise ValueError(f"eval.seeding must be 'hashed' or 'offset', got {self.seeding!r}")
         if self.num_rollouts < 1:
             raise ValueError(f"eval.num_rollouts must be >= 1, got {self.num_rollouts}")
         if self.workers < 1 or self.backend not in ("process", "ray"):
@@ -456,17 +460,27 @@ def recurrent_env_transforms(actor) -> list:
 def make_eval_env(cfg: EvalConfig, actor, *, task_id: int | None = None):
     """The evaluation env of ``cfg.task`` with the actor's recurrent transforms appended.
 
-    Success terminates the episode (``terminate_on_success=True``), so successful rollouts stop early.
+    robosuite / MetaWorld: success terminates the episode (``terminate_on_success=True``), so successful rollouts
+    stop early. LIBERO (``libero/<suite>/<task>``, in the LIBERO profile): :class:`~torchrl_skills.envs.libero.LiberoEnv`
+    with the protocol's settle steps, ``cfg.max_steps`` and the task id (the wrist camera when ``cfg.cameras`` holds
+    ``robot0_eye_in_hand``); seed its episodes with ``eval.seeding=offset`` for init state i mod 50.
     """
     from torchrl.envs import TransformedEnv
 
-    from torchrl_skills.envs.registry import make_env
+    from torchrl_skills.envs.registry import get_task, make_env
 
-    env = make_env(
-        cfg.task, cameras=tuple(cfg.cameras), image_size=cfg.image_size, horizon=cfg.max_steps,
-        terminate_on_success=True, task_id=task_id, seed=cfg.seed,
-    )
-    env = TransformedEnv(env)
+    if get_task(cfg.task).suite == "libero":
+        if cfg.object_state_dim:
+            raise ValueError(f"{cfg.task}: LIBERO envs have no object_state, but eval.object_state_dim="
+                             f"{cfg.object_state_dim}; set it to 0")
+        wrist = "robot0_eye_in_hand" if "robot0_eye_in_hand" in cfg.cameras else None
+        env = TransformedEnv(make_env(cfg.task, image_size=cfg.image_size, wrist_camera=wrist,
+                                      max_episode_steps=cfg.max_steps, task_id_value=task_id))
+    else:
+        env = TransformedEnv(make_env(
+            cfg.task, cameras=tuple(cfg.cameras), image_size=cfg.image_size, horizon=cfg.max_steps,
+            terminate_on_success=True, task_id=task_id, seed=cfg.seed,
+        ))
     if cfg.object_state_dim:
         env.append_transform(PadObservation(keys.OBJECT_STATE, cfg.object_state_dim))
     for t in recurrent_env_transforms(actor):
@@ -546,7 +560,7 @@ def evaluation_hook(eval_cfg: EvalConfig, make_actor: Callable[[], torch.nn.Modu
                                                   address=eval_cfg.ray_address)
         res = state["evaluator"].evaluate(
             actor, eval_cfg.num_rollouts, seed=eval_cfg.seed, max_steps=eval_cfg.max_steps,
-            deterministic=eval_cfg.deterministic, keep_key=record_key,
+            deterministic=eval_cfg.deterministic, keep_key=record_key, seeding=eval_cfg.seeding,
         )
         if record_key is not None and records is not None:
             records.clear()
