@@ -72,6 +72,7 @@ from torchrl.data.tensor_specs import Unbounded
 from torchrl.envs.libs import libero as _torchrl_libero
 
 from torchrl_skills import keys
+from torchrl_skills.utils.errors import MissingDependencyError
 
 __all__ = [
     "LiberoEnv",
@@ -238,10 +239,10 @@ def _activate_libero_path() -> None:
     if not path or importlib.util.find_spec("libero") is not None:
         return
     if not os.path.isdir(os.path.join(path, "libero")):
-        raise ImportError(f"TORCHRL_SKILLS_LIBERO_PATH={path!r} holds no LIBERO install; {INSTALL_HINT}")
+        raise MissingDependencyError(f"TORCHRL_SKILLS_LIBERO_PATH={path!r} holds no LIBERO install; {INSTALL_HINT}")
     robosuite = sys.modules.get("robosuite")
     if robosuite is not None and not str(getattr(robosuite, "__version__", "")).startswith("1.4"):
-        raise ImportError(
+        raise MissingDependencyError(
             f"robosuite {getattr(robosuite, '__version__', '?')} is already imported in this process, so the LIBERO "
             f"profile at {path} (robosuite 1.4.0) cannot be put on the path; start the process with "
             "`scripts/with_libero.sh <command>` instead"
@@ -263,12 +264,12 @@ def _require_libero():
     """Import LIBERO's benchmark module, or raise an ImportError that says how to install it."""
     _activate_libero_path()
     if importlib.util.find_spec("libero") is None:
-        raise ImportError(f"LIBERO is not importable in this process; {INSTALL_HINT}")
+        raise MissingDependencyError(f"LIBERO is not importable in this process; {INSTALL_HINT}")
     import robosuite
 
     version = str(getattr(robosuite, "__version__", "unknown"))
     if not version.startswith("1.4"):
-        raise ImportError(
+        raise MissingDependencyError(
             f"LIBERO needs robosuite 1.4.0, but robosuite {version} is imported (from {robosuite.__file__}); "
             f"{INSTALL_HINT}"
         )

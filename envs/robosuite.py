@@ -78,6 +78,7 @@ from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor
 from torchrl.envs.common import _EnvWrapper
 
 from torchrl_skills import keys
+from torchrl_skills.utils.errors import MissingDependencyError
 from torchrl_skills.envs import _gl
 from torchrl_skills.envs._common import (
     OBJECT_STATE_DIM,
@@ -149,7 +150,7 @@ def quiet_robosuite_logs() -> None:
 
 def _import_robosuite():
     if not _has_robosuite:
-        raise ImportError("robosuite is not installed: pip install robosuite==1.5.2 'mujoco>=3.3,<3.4'")
+        raise MissingDependencyError("robosuite is not installed: pip install robosuite==1.5.2 'mujoco>=3.3,<3.4'")
     _gl.setup_gl_backend()
     quiet_robosuite_logs()
     import robosuite
@@ -173,7 +174,7 @@ def check_robosuite_version(robosuite) -> None:
     """
     version = str(getattr(robosuite, "__version__", "unknown"))
     if version.split(".")[:2] != SUPPORTED_ROBOSUITE.split("."):
-        raise ImportError(
+        raise MissingDependencyError(
             f"torchrl_skills.envs.robosuite needs robosuite {SUPPORTED_ROBOSUITE}.x, but robosuite {version} is imported "
             f"(from {getattr(robosuite, '__file__', '?')}). This process runs the LIBERO profile (robosuite 1.4.0 first "
             "on PYTHONPATH, scripts/with_libero.sh): build LIBERO tasks here (make_env('libero/...')) and robosuite "

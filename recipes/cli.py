@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from torchrl_skills.utils.config import apply_overrides, config_to_dict, describe_config, json_safe
+from torchrl_skills.utils.errors import MissingDependencyError
 
 #: job name -> module under torchrl_skills.recipes
 JOBS = {
@@ -273,7 +274,7 @@ def main(argv=None) -> int:
         if not main_rank:  # under torchrun rank 0 prints the summary
             return 0
     except (ValueError, KeyError, TypeError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
-            PermissionError) as err:
+            PermissionError, MissingDependencyError) as err:
         # Bad input (unknown task, malformed dataset, ...): the message says what and how to fix it.
         if args.verbose:
             raise

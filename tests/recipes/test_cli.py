@@ -31,6 +31,19 @@ def test_bad_input_in_a_job_is_one_clear_line(capsys, tmp_path):
     assert "unknown task 'robosuite/Nope'" in err and "robosuite/Lift" in err and "Traceback" not in err
 
 
+def test_a_missing_optional_dependency_is_one_line_with_its_install_command(capsys, tmp_path, monkeypatch):
+    """A LIBERO task outside the LIBERO profile: the error names the install command, no traceback."""
+    from torchrl_skills.envs.libero import libero_available
+
+    if libero_available():
+        pytest.skip("LIBERO is importable here: the missing-dependency path cannot be reached")
+    monkeypatch.chdir(tmp_path)
+    task = "libero/libero_10/LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
+    rc = cli.main(["env-tour", "--preset", "smoke", f"tasks=[{task}]", "log.backend=none"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "scripts/install_libero.sh" in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize("job", sorted(cli.JOBS))
 def test_every_job_help_lists_its_documented_fields(job, capsys):
     from torchrl_skills.utils.config import describe_config

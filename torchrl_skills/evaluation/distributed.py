@@ -309,7 +309,9 @@ class ShardedEvaluator:
         try:
             import ray
         except ImportError as err:  # pragma: no cover - ray is a test dependency
-            raise ImportError("backend='ray' needs ray: pip install 'ray>=2.9' (or pip install -e '.[distributed]')") from err
+            from torchrl_skills.utils.errors import MissingDependencyError
+
+            raise MissingDependencyError("backend='ray' needs ray: pip install 'ray>=2.9' (or pip install -e '.[distributed]')") from err
         if not ray.is_initialized():
             if self.address:
                 ray.init(address=self.address, log_to_driver=False)
