@@ -10,10 +10,8 @@ from torchrl_skills.data import DemoDataset
 from torchrl_skills.evaluation.stats import wilson_interval
 from torchrl_skills.recipes import cli
 from torchrl_skills.recipes import evaluate as E
-from torchrl_skills.recipes import finetune_skills as F
-from torchrl_skills.recipes import pretrain_skills as P
 from torchrl_skills.recipes import train_bc as B
-from torchrl_skills.testing import write_multitask_demos
+from torchrl_skills.testing import smoke_skill_runs
 
 
 @pytest.fixture(scope="module")
@@ -21,15 +19,8 @@ def runs(tmp_path_factory):
     """A pretrain-skills run (1 epoch), a finetune-skills run on Lift (2 epochs, evaluated after epoch 2) and a
     train-bc pretraining run (1 epoch), all smoke-sized, on synthetic demos."""
     root = tmp_path_factory.mktemp("eval")
-    write_multitask_demos(root / "demos")
-    pc = P.smoke()
-    pc.data.root, pc.data.tasks, pc.log.run_dir = str(root / "demos"), ["Stack", "PickPlaceCan"], str(root / "pre")
-    pc.optim.epochs, pc.segmentation_demos = 1, 0
-    P.main(pc)
-    fc = F.smoke()
-    fc.pretrained, fc.log.run_dir = str(root / "pre"), str(root / "ft")
-    fc.data.root, fc.data.tasks, fc.eval.dataset_task = str(root / "demos"), ["Lift"], "Lift"
-    finetune = F.main(fc)
+    skills = smoke_skill_runs(root)
+    finetune, fc = skills["finetune"], skills["finetune_cfg"]
     bc = B.smoke()
     bc.data.root, bc.log.run_dir, bc.optim.epochs = str(root / "demos"), str(root / "bc"), 1
     B.main(bc)

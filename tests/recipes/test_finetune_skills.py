@@ -1,21 +1,13 @@
 import pytest
 
-from torchrl_skills.testing import write_multitask_demos as write_demos
 from torchrl_skills.evaluation.metrics import ResultsTable
 from torchrl_skills.recipes import finetune_skills as F
-from torchrl_skills.recipes import pretrain_skills as P
 
 
 def test_finetune_evaluates_in_robosuite(tmp_path):
-    write_demos(tmp_path / "demos")
-    pc = P.smoke()
-    pc.data.root, pc.data.tasks, pc.log.run_dir = str(tmp_path / "demos"), ["Stack", "PickPlaceCan"], str(tmp_path / "pre")
-    pc.optim.epochs, pc.segmentation_demos = 1, 0
-    P.main(pc)
-    fc = F.smoke()
-    fc.pretrained, fc.log.run_dir = str(tmp_path / "pre"), str(tmp_path / "ft")
-    fc.data.root, fc.data.tasks, fc.eval.dataset_task = str(tmp_path / "demos"), ["Lift"], "Lift"
-    out = F.main(fc)
+    from torchrl_skills.testing import smoke_skill_runs
+
+    out = smoke_skill_runs(tmp_path)["finetune"]
     assert out["pretrain_epochs"] == 1 and out["pretrained"].endswith("ckpt_0001.pt")
     assert list(out["success_by_epoch"]) == [2] and 0.0 <= out["final_success"] <= 1.0
     table = ResultsTable.from_csv(out["results_csv"])

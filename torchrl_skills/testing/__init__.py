@@ -15,3 +15,8 @@ __all__ = [
 from torchrl_skills.testing.nets import tiny_skill_batch, tiny_skill_config  # noqa: E402
 
 __all__ += ["tiny_skill_config", "tiny_skill_batch"]
+
+# --- smoke-sized recipe runs
+from torchrl_skills.testing.runs import smoke_skill_runs  # noqa: E402
+
+__all__ += ["smoke_skill_runs"]
