@@ -26,3 +26,14 @@ def test_mapped_packages_import():
 
     assert pathlib.Path(torchrl_skills.envs.__file__).parent.name == "envs"
     assert "collect-demos" in cli.JOBS
+
+
+def test_ci_runs_the_readme_test_command_verbatim():
+    """CI must run the README's test command: the command under "Run the tests" is the last line of .ci/run."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    block = readme.split("Run the tests", 1)[1].split("```bash\n", 1)[1].split("```", 1)[0].strip()
+    ci = [ln for ln in (root / ".ci" / "run").read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    assert ci[-1] == block
