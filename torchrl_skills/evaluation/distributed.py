@@ -102,11 +102,7 @@ def merge_shards(parts: Sequence[dict], num_episodes: int, keep_key=None) -> Rol
     got = [r["index"] for r in records]
     if got != list(range(num_episodes)):
         raise RuntimeError(f"sharded evaluation: got episode indices {got}, expected 0..{num_episodes - 1}")
-    data = []
-    if keep_key is not None:
-        from tensordict import TensorDict
-
-        data = [None if r.get("kept") is None else TensorDict({keep_key: r["kept"]}, [len(r["kept"])]) for r in records]
+    data = [_kept_td(r.get("kept"), keep_key) for r in records] if keep_key is not None else []
     return RolloutResult(data=data,
         success=torch.tensor([r["success"] for r in records], dtype=torch.bool),
         length=torch.tensor([r["length"] for r in records], dtype=torch.int64),
@@ -153,6 +149,13 @@ def _run_shard(env_blob: bytes, env_key: str, policy_blob: bytes, policy_key: st
          "return": float(res.returns[j]), "failure": res.failure[j], "message": res.failure_message[j],
          "kept": _kept(res.data[j], keep_key) if keep_key is not None else None}
         for j, (i, s) in enumerate(zip(indices, seeds))]}
+
+
+def _kept_td(values, key):
+    """``TensorDict({key: values})`` over the episode's steps, or None (a faulty episode)."""
+    from tensordict import TensorDict
+
+    return None if values is None else TensorDict({key: values}, [len(values)])
 
 
 def _kept(td, key):
@@ -256,10 +259,7 @@ class ShardedEvaluator:
                                    make_env=lambda: self.make_env(policy), keep_data=keep_key is not None, **options)
             self.last_workers = {os.getpid(): num_episodes}
             if keep_key is not None:
-                from tensordict import TensorDict
-
-                res.data = [None if (v := _kept(td, keep_key)) is None else TensorDict({keep_key: v}, [len(v)])
-                            for td in res.data]
+                res.data = [_kept_td(_kept(td, keep_key), keep_key) for td in res.data]
             return res
         env_blob = pickle.dumps(self.make_env)
         policy_blob = pickle.dumps(policy)

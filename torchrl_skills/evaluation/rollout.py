@@ -221,11 +221,11 @@ def _step_loop(env, policy, max_steps: int, td: TensorDictBase | None = None, ke
             steps.append({k: v for k in keep if (v := td.get(k, None)) is not None})
         if i == max_steps - 1:
             break
-        done = nxt.get("done", None)
+        done = nxt.get(keys.DONE, None)
         if done is not None:  # torchrl sets done = terminated | truncated
             if bool(done.any()):
                 break
-        elif any(bool(v.any()) for k in ("terminated", "truncated") if (v := nxt.get(k, None)) is not None):
+        elif any(bool(v.any()) for k in (keys.TERMINATED, keys.TRUNCATED) if (v := nxt.get(k, None)) is not None):
             break
         td = nxt
     if keep is None:
