@@ -33,3 +33,48 @@ def test_vs_reference_prints_a_ratio():
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "[tiny] training step vs reference (features in, batch 2x6" in out.stdout and "ratio" in out.stdout
+
+
+def test_reference_whole_step_trains():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import bench_skills as bs
+    finally:
+        sys.path.pop(0)
+    cfg = bs.ref_config("tiny")
+    model = bs.make_skill_model(cfg)
+    ref = bs.RefDEPSStep(cfg, model.encoder.feature_dim, full=True)
+    td = bs.tiny_skill_batch(2, 6, config=cfg)
+    loss = ref(torch.randn(2, 6, model.encoder.feature_dim), td[bs.keys.STATE], td[bs.keys.ACTION], td[bs.keys.MASK])
+    loss.backward()
+    assert torch.isfinite(loss) and all(p.grad is not None for p in ref.network_parameters())
+    assert sum(p.numel() for p in ref.network_parameters()) < sum(p.numel() for p in ref.parameters())
+
+
+def test_unpacked_q_gru_equals_the_packed_gru():
+    """The speed-up of q's GRU (no packing) keeps the packed call's outputs and gradients."""
+    from torch import nn
+    from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
+
+    from torchrl_skills.modules.skill_networks import _masked_bigru
+
+    torch.manual_seed(0)
+    for layers in (1, 2):
+        gru = nn.GRU(5, 7, layers, batch_first=True, bidirectional=True).double()
+        x = torch.randn(4, 9, 5, dtype=torch.double, requires_grad=True)
+        lengths = torch.tensor([9, 6, 1, 3])
+        mask = torch.arange(9) < lengths[:, None]
+        out, _ = gru(pack_padded_sequence(x, lengths, batch_first=True, enforce_sorted=False))
+        want, _ = pad_packed_sequence(out, batch_first=True, total_length=9)
+        x_nan = x.detach().clone()
+        x_nan[~mask] = float("nan")  # padding never reaches the outputs or the gradients
+        x_nan.requires_grad_(True)
+        got = _masked_bigru(gru, x_nan, mask, lengths)
+        w = torch.randn_like(want)
+        g_want = torch.autograd.grad((want * w).sum(), [x, *gru.parameters()])
+        g_got = torch.autograd.grad((got * w).sum(), [x_nan, *gru.parameters()])
+        torch.testing.assert_close(got, want)
+        torch.testing.assert_close(g_got[0][mask], g_want[0][mask])
+        assert (g_got[0][~mask] == 0).all()
+        for a, b in zip(g_got[1:], g_want[1:]):
+            torch.testing.assert_close(a, b)
