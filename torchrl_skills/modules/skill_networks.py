@@ -24,7 +24,6 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from torchrl_skills.modules.heads import GMMGripperHead, make_mlp
 
@@ -55,6 +54,42 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim: int | Sequence[
 
 def _scale(raw: torch.Tensor, min_scale: float) -> torch.Tensor:
     return F.softplus(raw) + min_scale
+
+
+def _masked_bigru(gru: nn.GRU, x: torch.Tensor, mask: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """A bidirectional ``nn.GRU`` over right-padded rows, as ``pack_padded_sequence`` would run it, without packing.
+
+    The forward direction runs over the padded rows (padding comes after the valid steps, so it cannot reach
+    them); the reverse direction runs forward over each row with its valid prefix reversed in place (padding then
+    again comes last), and its outputs are reversed back. Padded inputs are zeroed first (so that non-finite
+    padding cannot reach the gradients) and padded outputs are zero, as ``pad_packed_sequence`` writes them.
+    Same parameters and the same maths as the packed call, but each direction is one dense ``aten::gru`` call:
+    on a CPU the packed call's per-step batch slicing costs several times the GRU itself (measured in
+    docs/skills-model.md).
+
+    Shapes: ``x [N, T, D]``, ``mask [N, T]`` (bool, a prefix per row), ``lengths [N]`` → ``[N, T, 2H]``.
+    """
+    N, T, _ = x.shape
+    H = gru.hidden_size
+    ar = torch.arange(T, device=x.device)
+    L = lengths.clamp_min(1).unsqueeze(-1)
+    rev = torch.where(ar < L, L - 1 - ar, ar).unsqueeze(-1)  # [N, T, 1]: reverses each valid prefix (an involution)
+    m = mask.unsqueeze(-1)
+    inp = torch.where(m, x, torch.zeros((), dtype=x.dtype, device=x.device))
+    h0 = x.new_zeros(1, N, H)
+    names = ("weight_ih", "weight_hh", "bias_ih", "bias_hh") if gru.bias else ("weight_ih", "weight_hh")
+    drop = gru.dropout if gru.training else 0.0
+    for layer in range(gru.num_layers):
+        outs = []
+        for sfx in ("", "_reverse"):
+            w = [getattr(gru, f"{n}_l{layer}{sfx}") for n in names]
+            xi = inp if not sfx else inp.gather(1, rev.expand(N, T, inp.shape[-1]))
+            o, _ = torch._VF.gru(xi, h0, w, gru.bias, 1, 0.0, gru.training, False, True)
+            outs.append(o if not sfx else o.gather(1, rev.expand(N, T, H)))
+        inp = torch.cat(outs, -1)
+        if drop > 0 and layer < gru.num_layers - 1:
+            inp = F.dropout(inp, drop, True)
+    return torch.where(m, inp, torch.zeros((), dtype=inp.dtype, device=inp.device))
 
 
 # ------------------------------------------------------------------- networks
@@ -137,9 +172,7 @@ class VariationalNetwork(nn.Module):
         else:
             mf = mask.reshape(N, T).bool()
         lengths = self.lengths_from_mask(mf)
-        packed = pack_padded_sequence(xf, lengths.clamp_min(1).cpu(), batch_first=True, enforce_sorted=False)
-        out, _ = self.gru(packed)
-        h, _ = pad_packed_sequence(out, batch_first=True, total_length=T)
+        h = _masked_bigru(self.gru, xf, mf, lengths)
         K, Z, n, R = self.num_skills, self.param_dim, self.n_param_sets, self._raw_per_skill
         logits = self.logits_head(h)
         raw = self.param_head(h).unflatten(-1, (K, R))  # [N, T, K, R]: loc (and raw scale)
