@@ -27,8 +27,7 @@ from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
     DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint,
-    open_demos,
-    results_from_history, start_run,
+    open_demos, results_from_history, start_run, validation_loader,
 )
 
 log = logging.getLogger(__name__)
@@ -114,7 +113,8 @@ def main(cfg: FinetuneSkillsConfig) -> dict:
                                   record_key=keys.SKILL_INDEX, records=skill_log)
     try:
         out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="skills", model_config=model.config, logger=logger,
-                        on_epoch_end=hook, desc=f"finetune-skills {task_name}")
+                        on_epoch_end=hook, desc=f"finetune-skills {task_name}",
+                        val_loader=validation_loader(cfg.data))
     finally:
         close()
     pt = int(payload.get("epoch", -1))

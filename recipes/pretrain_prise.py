@@ -26,7 +26,7 @@ from torchrl_skills.modules.prise import PriseModelConfig
 from torchrl_skills.recipes.pretrain_skills import _check_task_ids
 from torchrl_skills.utils import make_logger
 from torchrl_skills.utils.distributed import is_main
-from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run
+from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run, validation_loader
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +191,8 @@ def main(cfg: PretrainPriseConfig) -> dict:
         return learn_vocabulary(model, ds, cfg.bpe, tokenizer_path(run_dir, epoch))
 
     out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="prise", model_config=cfg.model, logger=logger,
-                    on_epoch_end=stage_two, desc="pretrain-prise")
+                    on_epoch_end=stage_two, desc="pretrain-prise",
+                    val_loader=validation_loader(cfg.data))
     final = tokenizer_path(run_dir, out["epoch"])
     vocab = {}
     if is_main():  # under torchrun rank 0 writes (stage II ran there, in fit's on_epoch_end)

@@ -24,7 +24,7 @@ import torch
 from torchrl_skills import keys
 from torchrl_skills.utils import make_logger
 from torchrl_skills.utils.distributed import is_main
-from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run
+from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run, validation_loader
 
 log = logging.getLogger(__name__)
 
@@ -146,19 +146,23 @@ def paper() -> PretrainSkillsConfig:
 
 #: LIBERO-90 has 90 tasks: a dataset imported from all of its files has a 90-row task table (the task id input)
 LIBERO_90_TASKS = 90
-#: demos 0-44 of each task train, 45-49 are Paper A's validation demos (its Appendix A; not read by the presets)
+#: demos 0-44 of each task train, 45-49 are Paper A's validation demos (its Appendix A): the libero90 presets
+#: log their loss after every epoch (data.val_demos)
 LIBERO_TRAIN_DEMOS = 45
+LIBERO_VAL_DEMOS = 5
 
 
 def libero90() -> PretrainSkillsConfig:
-    """Paper A on LIBERO-90 (GPU): its 80 pretraining tasks (all but Appendix B's 10), demos 0-44 of each, two 128²
+    """Paper A on LIBERO-90 (GPU): its 80 pretraining tasks (all but Appendix B's 10), demos 0-44 of each (45-49:
+    the validation loss after every epoch), two 128²
     cameras with ResNet-18, 1024-wide nets, K = 10, Z = 2, 20 epochs of batch 3 at lr 3e-4, a checkpoint every 5.
     data.root is a dataset imported from the LIBERO-90 HDF5 files with import_libero (docs/libero.md)."""
     from torchrl_skills.envs.libero import paper_a_libero_split
 
     train, _ = paper_a_libero_split()
     return PretrainSkillsConfig(
-        data=DataConfig(root="runs/libero90/demos", tasks=train, num_demos=LIBERO_TRAIN_DEMOS, batch_size=3),
+        data=DataConfig(root="runs/libero90/demos", tasks=train, num_demos=LIBERO_TRAIN_DEMOS,
+                        val_demos=LIBERO_VAL_DEMOS, batch_size=3),
         model=_model_config(num_tasks=LIBERO_90_TASKS),
         optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
         log=LogConfig(run_dir="runs/libero90/pretrain-skills"),
@@ -281,7 +285,7 @@ def main(cfg: PretrainSkillsConfig) -> dict:
     loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
     logger = make_logger(cfg.log.backend, run_dir, "pretrain-skills", project=cfg.log.project)
     out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="skills", model_config=cfg.model, logger=logger,
-                    desc="pretrain-skills")
+                    desc="pretrain-skills", val_loader=validation_loader(cfg.data))
     stats = segmentation_report(model, ds, run_dir, cfg.segmentation_demos) if ds.num_episodes and is_main() else {}
     last = out["history"][-1] if out["history"] else {}
     return {

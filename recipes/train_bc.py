@@ -26,7 +26,7 @@ from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
     DataConfig, EvalConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, open_demos,
-    results_from_history, start_run,
+    results_from_history, start_run, validation_loader,
 )
 
 log = logging.getLogger(__name__)
@@ -109,17 +109,19 @@ def paper() -> TrainBCConfig:
 
 
 def libero90() -> TrainBCConfig:
-    """Paper A's multitask BC on LIBERO-90 (GPU): the 80 pretraining tasks (all but Appendix B's 10), demos 0-44,
-    ResNet-18 on two 128² cameras, LSTM 1024, GMM head, 20 epochs of batch 3 at lr 3e-4 (an import_libero dataset,
-    docs/libero.md). stage=finetune: data.tasks=[<held-out task>] data.batch_size=2 init_from=...; its epochs are
-    evaluated with `torchrl-skills eval --preset libero90` (eval.every=0 here: the in-job evaluation builds
-    robosuite / MetaWorld envs only)."""
+    """Paper A's multitask BC on LIBERO-90 (GPU): the 80 pretraining tasks (all but Appendix B's 10), demos 0-44
+    (45-49: the validation loss after every epoch), ResNet-18 on two 128² cameras, LSTM 1024, GMM head, 20 epochs
+    of batch 3 at lr 3e-4 (an import_libero dataset, docs/libero.md). stage=finetune: data.tasks=[<held-out task>]
+    data.batch_size=2 init_from=...; eval.every=0 here, so its epochs are evaluated afterwards with
+    `torchrl-skills eval --preset libero90` in the LIBERO profile (or, run in that profile, eval.every=1
+    eval.seeding=offset eval.seed=0 evaluates during training; `skills-pipeline --preset libero90` does all of it)."""
     from torchrl_skills.envs.libero import paper_a_libero_split
-    from torchrl_skills.recipes.pretrain_skills import LIBERO_90_TASKS, LIBERO_TRAIN_DEMOS
+    from torchrl_skills.recipes.pretrain_skills import LIBERO_90_TASKS, LIBERO_TRAIN_DEMOS, LIBERO_VAL_DEMOS
 
     train, heldout = paper_a_libero_split()
     return TrainBCConfig(
-        data=DataConfig(root="runs/libero90/demos", tasks=train, num_demos=LIBERO_TRAIN_DEMOS, batch_size=3),
+        data=DataConfig(root="runs/libero90/demos", tasks=train, num_demos=LIBERO_TRAIN_DEMOS,
+                        val_demos=LIBERO_VAL_DEMOS, batch_size=3),
         model=BCModelConfig(num_tasks=LIBERO_90_TASKS),
         optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
         eval=EvalConfig(task=f"libero/libero_90/{heldout[0]}", dataset_task=heldout[0], num_rollouts=20, max_steps=600,
@@ -177,7 +179,8 @@ def main(cfg: TrainBCConfig) -> dict:
         hook, close = evaluation_hook(cfg.eval, lambda: actor, epochs=cfg.optim.epochs, task_id=ds.task_id(task_name))
     try:
         out = fit_model(loss, actor, loader, cfg.optim, run_dir, kind="bc", model_config=model_cfg, logger=logger,
-                        on_epoch_end=hook, desc=f"train-bc {cfg.stage}")
+                        on_epoch_end=hook, desc=f"train-bc {cfg.stage}",
+                        val_loader=validation_loader(cfg.data))
     finally:
         close()
     last = out["history"][-1] if out["history"] else {}

@@ -162,6 +162,12 @@ def test_filter_first_n_episode_td(ds):
     assert ds.first_n(2, task="task_1").episode_ids == ds.first_n(3, task="task_1").episode_ids[:2]
     with pytest.raises(ValueError, match="task 'task_0' has 4 episodes here, fewer than n=5"):
         ds.first_n(5, task="task_0")
+    # demos start..stop-1 of each task: the validation demos after first_n's training demos
+    assert ds.demo_range(2, 4).episode_ids == [4, 5, 6, 7]
+    assert ds.demo_range(1, 3, task="task_1").episode_ids == [3, 5]
+    assert set(ds.demo_range(2, 4).episode_ids).isdisjoint(ds.first_n(2).episode_ids)
+    with pytest.raises(ValueError, match="0 <= start < stop"):
+        ds.demo_range(3, 3)
     with pytest.raises(KeyError, match="no task 'nope'"):
         ds.filter(tasks=["nope"])
     with pytest.raises(KeyError, match="episode 0 is not in this dataset"):

@@ -233,3 +233,69 @@ def test_wandb_loggers_of_one_process_are_separate_runs_and_say_offline_once(tmp
     assert dir_a.startswith(str(tmp_path / "a")) and dir_b.startswith(str(tmp_path / "b"))
     told = [r.levelno for r in caplog.records if "wandb is offline" in r.getMessage()]
     assert told == [logging.INFO, logging.DEBUG]
+
+
+# ---------------------------------------------------------------- validation demos (issue 13: LIBERO's 45 + 5 split)
+def test_validation_demos_are_the_next_ones_of_each_task_and_disjoint_from_training(tmp_path):
+    from torchrl_skills.testing.data import make_dataset
+    from torchrl_skills.utils.training import DataConfig, open_demos, open_validation_demos
+
+    make_dataset(tmp_path / "d", 12, num_tasks=3)  # episode e belongs to task e % 3: 4 per task
+    cfg = DataConfig(root=str(tmp_path / "d"), tasks=["task_0", "task_2"], num_demos=2, val_demos=1)
+    train, val = open_demos(cfg), open_validation_demos(cfg)
+    assert train.episode_ids == [0, 2, 3, 5]
+    assert val.episode_ids == [6, 8] and val.episode_task_ids == [0, 2]  # the third demo of each task
+    assert open_validation_demos(DataConfig(root=str(tmp_path / "d"), num_demos=2)) is None
+    with pytest.raises(ValueError, match="task 'task_0' has 4 episodes here, fewer than n=5.*val_demos=3"):
+        open_validation_demos(DataConfig(root=str(tmp_path / "d"), num_demos=2, val_demos=3))
+    with pytest.raises(ValueError, match="needs data.num_demos > 0"):
+        DataConfig(val_demos=5)
+
+
+class _NoisyLinear(torch.nn.Module):
+    """A loss that draws from the global RNG in every forward (as the skill ELBO's reparameterised samples do)."""
+
+    def __init__(self):
+        super().__init__()
+        self.lin = torch.nn.Linear(3, 1)
+
+    def forward(self, td):
+        pred = self.lin(td["x"]) + 0.1 * torch.randn(td.shape[0], 1)
+        return TensorDict({"loss_mse": (pred - td["y"]).pow(2).mean(), "bias": self.lin.bias.sum().detach()}, [])
+
+
+def _xy(seed, n=4):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, 3, generator=g)
+    return TensorDict({"x": x, "y": x.sum(-1, keepdim=True)}, [n])
+
+
+def _fit_noisy(ckpt_dir, val):
+    torch.manual_seed(0)
+    loss = _NoisyLinear()
+    opt = torch.optim.Adam(loss.parameters(), lr=0.1)
+    out = fit(loss, opt, lambda e: [_xy(e), _xy(e + 100)], epochs=3, ckpt_dir=ckpt_dir, modules={"m": loss},
+              val_batches=val)
+    return loss, out
+
+
+def test_fit_validation_loss_is_the_mean_over_the_validation_batches_and_leaves_training_alone(tmp_path):
+    val = [_xy(1000, 5), _xy(1001, 3)]
+    with_val, out = _fit_noisy(tmp_path / "a", val)
+    without, out0 = _fit_noisy(tmp_path / "b", None)
+    # the validation pass must not move the training random stream: same weights with and without it
+    for a, b in zip(with_val.parameters(), without.parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert "val_loss" not in out0["history"][-1]
+    # direct computation after the last epoch: the loss of each batch with the noise drawn after manual_seed(epoch)
+    torch.manual_seed(3)
+    with torch.no_grad():
+        direct = []
+        for td in val:
+            pred = with_val.lin(td["x"]) + 0.1 * torch.randn(td.shape[0], 1)
+            direct.append(float((pred - td["y"]).pow(2).mean()))
+    last = out["history"][-1]
+    assert last["val_loss"] == pytest.approx(sum(direct) / 2, rel=1e-6)
+    assert last["val_loss_mse"] == pytest.approx(last["val_loss"], rel=1e-6)
+    assert last["val_bias"] == pytest.approx(float(with_val.lin.bias.detach()), rel=1e-6)
+    assert with_val.training  # back in train mode

@@ -558,14 +558,27 @@ class DemoDataset:
         """
         if not isinstance(n, int) or n <= 0:
             raise ValueError(f"n must be a positive int, got {n!r}")
+        return self.demo_range(0, n, task)
+
+    def demo_range(self, start: int, stop: int, task: str | int | None = None) -> "DemoDataset":
+        """Episodes ``start .. stop - 1`` (in write order) of ``task``, or of each task when ``task`` is None.
+
+        With ``first_n(45)`` for training, ``demo_range(45, 50)`` is the held-out validation set (Paper A's
+        LIBERO split: demos 0-44 train, 45-49 validate).
+
+        Raises:
+            ValueError: ``0 <= start < stop`` does not hold, or a task has fewer than ``stop`` episodes.
+        """
+        if not (isinstance(start, int) and isinstance(stop, int) and 0 <= start < stop):
+            raise ValueError(f"demo_range needs ints 0 <= start < stop, got start={start!r}, stop={stop!r}")
         tasks = [self.task_id(task)] if task is not None else sorted(set(self._task_ids.tolist()))
         keep = []
         for t in tasks:
             idx = (self._task_ids == t).nonzero().squeeze(-1).tolist()
-            if len(idx) < n:
+            if len(idx) < stop:
                 name = self.tasks[t]["name"]
-                raise ValueError(f"{self.root}: task {name!r} has {len(idx)} episodes here, fewer than n={n}")
-            keep += idx[:n]
+                raise ValueError(f"{self.root}: task {name!r} has {len(idx)} episodes here, fewer than n={stop}")
+            keep += idx[start:stop]
         return self._subset(torch.tensor(sorted(keep), dtype=torch.int64))
 
     # ------------------------------------------------------------------ samplers

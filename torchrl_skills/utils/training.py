@@ -50,7 +50,8 @@ from torchrl_skills.utils.run import NullLogger, progress, seed_everything
 
 __all__ = [
     "fit", "checkpoint_path", "sum_losses", "log_metrics",
-    "DataConfig", "OptimConfig", "LogConfig", "EvalConfig", "open_demos", "epoch_batches",
+    "DataConfig", "OptimConfig", "LogConfig", "EvalConfig", "open_demos", "open_validation_demos",
+    "validation_loader", "validation_metrics", "epoch_batches",
     "recurrent_env_transforms", "make_eval_env", "PadObservation", "evaluation_hook", "results_from_history", "epoch_lines",
     "resolve_checkpoint", "start_run", "fit_model", "load_model_checkpoint",
 ]
@@ -121,6 +122,7 @@ def fit(
     log_every: int | None = None,
     bf16: bool = False,
     compile: bool = False,
+    val_batches: Iterable[TensorDictBase] | None = None,
 ) -> dict:
     """Train for ``epochs`` epochs with checkpoints and resume; returns ``{"history", "epoch", "resumed_from", "ckpt"}``.
 
@@ -149,6 +151,9 @@ def fit(
             evaluation, at DEBUG otherwise (default: a tenth of ``epochs``).
         bf16: run the loss's forward under bf16 autocast (backward and the optimizer stay float32).
         compile: run the loss's forward through ``torch.compile``.
+        val_batches: validation batches (re-iterated every epoch, e.g. an unshuffled EpisodeLoader): after each
+            epoch :func:`validation_metrics` computes the loss on them, logged as ``val/*`` and kept in the history
+            as ``val_<name>`` (``val_loss``, ...). The training RNG stream is untouched.
 
     Raises:
         ValueError: ``epochs`` < 0 or ``checkpoint_every`` < 1.
@@ -217,6 +222,10 @@ def fit(
         metrics["epoch"] = epoch
         metrics["num_batches"] = count
         log_metrics(logger, {k: v for k, v in metrics.items() if k != "epoch"}, step=epoch, prefix=log_prefix)
+        if val_batches is not None:  # every rank computes the same figure (the whole set, a fixed seed)
+            val = validation_metrics(loss_module, val_batches, seed=epoch, device=device)
+            log_metrics(logger, val, step=epoch, prefix="val/")
+            metrics.update({f"val_{k}": v for k, v in val.items()})
         history.append(metrics)
         saving = epoch % checkpoint_every == 0 or epoch == epochs
 
@@ -265,12 +274,20 @@ class DataConfig:
     """Task names of the dataset's task table to use (empty = all tasks)."""
     num_demos: int = 0
     """Use the first N demos of each task (0 = all)."""
+    val_demos: int = 0
+    """Hold out the next N demos of each task (after the first num_demos) as a validation set: its loss is
+    computed after every epoch and logged as val/* (Paper A's LIBERO split: num_demos=45 val_demos=5; 0 = none)."""
     batch_size: int = 3
     """Whole episodes per batch (paper: 3 in pretraining, 2 in finetuning)."""
 
     def __post_init__(self):
         if self.num_demos < 0:
             raise ValueError(f"data.num_demos must be >= 0 (0 = all), got {self.num_demos}")
+        if self.val_demos < 0:
+            raise ValueError(f"data.val_demos must be >= 0 (0 = no validation), got {self.val_demos}")
+        if self.val_demos and not self.num_demos:
+            raise ValueError(f"data.val_demos={self.val_demos} needs data.num_demos > 0: the validation demos are "
+                             "the ones after the first num_demos of each task (e.g. num_demos=45 val_demos=5)")
         if self.batch_size < 1:
             raise ValueError(f"data.batch_size must be >= 1, got {self.batch_size}")
         self.tasks = list(self.tasks)
@@ -432,6 +449,62 @@ def open_demos(cfg: DataConfig, *, tasks: list[str] | None = None):
             f"(tasks here: {[t['name'] for t in ds.metadata['tasks']]})"
         )
     return ds
+
+
+def open_validation_demos(cfg: DataConfig, *, tasks: list[str] | None = None):
+    """The validation demos of ``cfg``: episodes ``num_demos .. num_demos + val_demos - 1`` of each task (None when
+    ``cfg.val_demos`` is 0). They never overlap :func:`open_demos`'s training set.
+
+    Raises:
+        ValueError: a task has fewer than ``num_demos + val_demos`` demos (the message names the task).
+    """
+    if not cfg.val_demos:
+        return None
+    from torchrl_skills.data import DemoDataset
+
+    ds = DemoDataset.open(Path(cfg.root))
+    tasks = list(tasks if tasks is not None else cfg.tasks)
+    if tasks:
+        ds = ds.filter(tasks=tasks)
+    try:
+        return ds.demo_range(cfg.num_demos, cfg.num_demos + cfg.val_demos)
+    except ValueError as e:
+        raise ValueError(f"{e}; data.num_demos={cfg.num_demos} + data.val_demos={cfg.val_demos} demos per task are "
+                         "needed (lower data.val_demos, or 0 for no validation)") from None
+
+
+def validation_loader(cfg: DataConfig, batch_size: int | None = None):
+    """An unshuffled EpisodeLoader over :func:`open_validation_demos` (None without validation demos), for
+    :func:`fit_model`'s ``val_loader``."""
+    ds = open_validation_demos(cfg)
+    return None if ds is None else ds.episode_loader(batch_size or cfg.batch_size, shuffle=False)
+
+
+def validation_metrics(loss_module: torch.nn.Module, batches: Iterable[TensorDictBase], *, seed: int,
+                       device: torch.device | None = None) -> dict:
+    """Mean of the loss and of its scalar metrics over ``batches``, without gradients, in eval mode, under a fixed
+    seed (a stochastic loss gives the same validation figure for the same weights), with the caller's RNG state
+    restored afterwards so that training draws the same numbers with or without validation."""
+    sums: dict[str, float] = {}
+    count = 0
+    was_training = loss_module.training
+    loss_module.eval()
+    devices = [device] if device is not None and device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices), torch.no_grad():
+        torch.manual_seed(seed)
+        for batch in batches:
+            if device is not None:
+                batch = batch.to(device)
+            out = loss_module(batch)
+            count += 1
+            sums["loss"] = sums.get("loss", 0.0) + float(sum_losses(out))
+            for name, value in out.items():
+                if isinstance(name, str) and isinstance(value, torch.Tensor) and value.numel() == 1:
+                    sums[name] = sums.get(name, 0.0) + float(value)
+    loss_module.train(was_training)
+    if count == 0:
+        raise ValueError("validation_metrics: the validation batches are empty")
+    return {k: v / count for k, v in sums.items()}
 
 
 def epoch_batches(loader) -> Callable[[int], Iterable[TensorDictBase]]:
@@ -724,7 +797,8 @@ def check_rerun_config(cfg, run_dir: str | os.PathLike) -> None:
 
 def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, optim: OptimConfig,
               run_dir: str | os.PathLike, *, kind: str, model_config, logger=None,
-              on_epoch_end: Callable[[int, dict], Mapping[str, Any] | None] | None = None, desc: str = "train") -> dict:
+              on_epoch_end: Callable[[int, dict], Mapping[str, Any] | None] | None = None, desc: str = "train",
+              val_loader=None) -> dict:
     """:func:`fit` a recipe's ``model`` with Adam over ``loss_module``'s parameters, as ``optim`` says.
 
     Checkpoints go to ``<run_dir>/checkpoints`` and carry ``model_config`` (a dataclass, stored as a dict) and
@@ -742,6 +816,7 @@ def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, opti
         kind: what the checkpoint holds (e.g. ``"skills"``, ``"bc"``).
         model_config: the dataclass the model was built from.
         logger, on_epoch_end, desc: as in :func:`fit`.
+        val_loader: validation batches (:func:`validation_loader`), :func:`fit`'s ``val_batches``.
 
     Returns:
         What :func:`fit` returns.
@@ -754,7 +829,7 @@ def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, opti
         modules={"model": model}, checkpoint_every=optim.checkpoint_every, logger=logger,
         grad_clip=optim.grad_clip or None, on_epoch_end=on_epoch_end, desc=desc, device=optim.device,
         extra_state={"model_config": dataclasses.asdict(model_config), "kind": kind}, bf16=optim.bf16,
-        compile=optim.compile,
+        compile=optim.compile, val_batches=val_loader,
     )
 
 
