@@ -327,6 +327,10 @@ def main(cfg: EvaluateConfig) -> dict:
         if record_key == keys.SKILL_INDEX:
             seqs = [td[record_key] for td in res.data if td is not None]
             detail["rollout_segments"] = segment_statistics(seqs, num_skills=model_config.num_skills) if seqs else {}
+        elif kind == "prise":
+            from torchrl_skills.modules.prise import codes_per_token
+
+            detail["rollout_codes_per_token"] = codes_per_token(td[record_key] for td in res.data if td is not None)
         details[task] = detail
         log.info("eval %s: %d/%d successes (%.2f, 95%% CI %.2f-%.2f), mean length %.1f%s", task, k, n, k / n, low,
                  high, res.mean_length, f", faults {res.faults}" if res.faults else "")

@@ -30,7 +30,7 @@ from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
     DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint,
-    open_demos, results_from_history, start_run,
+    open_demos, results_from_history, start_run, validation_loader,
 )
 
 log = logging.getLogger(__name__)
@@ -136,7 +136,7 @@ def load_prise_model(path, epoch: int = 0, device="cpu"):
 def main(cfg: FinetunePriseConfig) -> dict:
     """Finetune + evaluate; returns success per evaluated epoch, its mean, and ``results_csv``."""
     from torchrl_skills.evaluation.plots import plot_success_curve
-    from torchrl_skills.modules.prise import PRISE_REFILL, make_prise_actor
+    from torchrl_skills.modules.prise import PRISE_REFILL, codes_per_token, make_prise_actor
     from torchrl_skills.objectives.prise import PriseTokenLoss
 
     start = time.time()
@@ -163,7 +163,8 @@ def main(cfg: FinetunePriseConfig) -> dict:
                                   record_key=PRISE_REFILL, records=refills)
     try:
         out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="prise", model_config=model.config, logger=logger,
-                        on_epoch_end=hook, desc=f"finetune-prise {task_name}")
+                        on_epoch_end=hook, desc=f"finetune-prise {task_name}",
+                        val_loader=validation_loader(cfg.data))
     finally:
         close()
     pt = int(payload.get("epoch", -1))
@@ -174,7 +175,6 @@ def main(cfg: FinetunePriseConfig) -> dict:
         plot_success_curve(table, run_dir / "success_curve.png", title=f"{cfg.method} on {task_name}")
     success = {r.epoch: r.success for r in table.records}
     last = out["history"][-1] if out["history"] else {}
-    steps, tokens = sum(len(r) for r in refills), sum(int(r.sum()) for r in refills)
     return {
         "method": cfg.method,
         "task": task_name,
@@ -186,7 +186,7 @@ def main(cfg: FinetunePriseConfig) -> dict:
         "mean_success": sum(success.values()) / len(success) if success else float("nan"),
         "final_success": success[max(success)] if success else float("nan"),
         "train": {k: v for k, v in last.items() if isinstance(v, (int, float))},
-        "rollout_codes_per_token": steps / tokens if tokens else float("nan"),
+        "rollout_codes_per_token": codes_per_token(refills),
         "results_csv": str(Path(cfg.log.run_dir) / "results.csv"),
         "wall_time_s": round(time.time() - start, 1),
     }

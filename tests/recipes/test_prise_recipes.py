@@ -73,6 +73,31 @@ def test_finetune_evaluates_in_robosuite(pretrained, tmp_path):
     assert tok is not None and tok.vocab_size == out["vocab_size"] and model.token_policy is not None
 
 
+def test_eval_of_a_finetuned_prise_checkpoint_equals_the_finetune_jobs_own_evaluation(pretrained, tmp_path):
+    """`torchrl-skills eval` on a finetune-prise checkpoint (issue 13: its PRISE path): with the finetuning's own
+    eval settings (seed 1000, hashed seeds, 2 rollouts of 10 steps) it replays the same episodes: the same
+    successes, lengths and token choices step by step (codes played per chosen token)."""
+    from torchrl_skills.recipes import evaluate as E
+
+    root, _, _ = pretrained
+    fc = F.smoke()
+    fc.pretrained, fc.log.run_dir, fc.optim.epochs = str(root / "pre"), str(tmp_path / "ft"), 1
+    fc.data.root, fc.data.tasks = str(root / "demos"), ["Lift"]
+    fc.eval = EvalConfig(task="robosuite/Lift", dataset_task="Lift", num_rollouts=2, max_steps=10, cameras=[],
+                         object_state_dim=0)
+    ft = F.main(fc)
+    ev = E.smoke()
+    ev.checkpoint, ev.run_dir, ev.tasks, ev.num_rollouts, ev.max_steps = str(tmp_path / "ft"), str(tmp_path / "ev"), \
+        ["robosuite/Lift"], 2, 10
+    out = E.main(ev)
+    task = out["tasks"]["robosuite/Lift"]
+    assert out["kind"] == "prise" and out["epoch"] == 1 and (out["seed"], out["seeding"]) == (fc.eval.seed, "hashed")
+    assert task["success"] == ft["final_success"] and task["rollout_length"] == [10, 10]
+    assert task["rollout_codes_per_token"] == ft["rollout_codes_per_token"] >= 1.0
+    assert task["task_id"] == open_demos(fc.data).task_id("Lift")
+    assert task["ci_low"] <= task["success"] <= task["ci_high"] and task["num_rollouts"] == 2
+
+
 def test_finetune_errors(pretrained, tmp_path):
     root, _, _ = pretrained
     with pytest.raises(ValueError, match="data.tasks"):

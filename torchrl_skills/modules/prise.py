@@ -60,7 +60,7 @@ __all__ = [
     "PRISE_HISTORY", "PRISE_HISTORY_MASK", "PRISE_CODE_BUFFER",
     "VectorQuantizer", "CausalHistoryEncoder", "ActionEncoder", "CodeDecoder", "PriseModelConfig", "PriseModel",
     "make_prise_model", "HistoryModule", "TokenPolicyModule", "CodeBufferModule", "CodeDecoderModule", "PriseActor",
-    "make_prise_actor", "CodeTokenizer", "longest_prefix_tokens", "demo_code_sequences",
+    "make_prise_actor", "CodeTokenizer", "longest_prefix_tokens", "demo_code_sequences", "codes_per_token",
 ]
 
 log = logging.getLogger(__name__)
@@ -940,3 +940,24 @@ def demo_code_sequences(model: PriseModel, dataset, *, batch_size: int = 8, devi
             out += [codes[b, : int(n)].tolist() for b, n in enumerate(lengths)]
     model.train(was_training)
     return out
+
+
+def codes_per_token(refills) -> float:
+    """Codes played per token the policy chose, over rollouts: steps / refill steps.
+
+    Args:
+        refills: per rollout, its :data:`PRISE_REFILL` entry (``[T]`` or ``[T, 1]`` bool).
+
+    Returns:
+        The ratio (1.0 when every step picks a token), NaN when no step did.
+
+    Examples:
+        >>> codes_per_token([torch.tensor([True, False, False]), torch.tensor([[True], [True]])])
+        1.6666666666666667
+    """
+    steps = tokens = 0
+    for r in refills:
+        r = r.reshape(r.shape[0], -1)[:, 0]
+        steps += int(r.shape[0])
+        tokens += int(r.sum())
+    return steps / tokens if tokens else float("nan")
