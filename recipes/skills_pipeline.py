@@ -1,11 +1,14 @@
-"""Paper A end to end on robosuite: collect demos → pretrain skills and BC → finetune on held-out tasks → Table 1.
+"""Paper A end to end: demos → pretrain skills and BC → finetune on held-out tasks → Table 1.
 
-``torchrl-skills skills-pipeline --preset cpu`` (about 25 min on 2 cores) or ``--preset table1`` (the full
-Table-1 protocol at CPU scale, <= 150 min).
+``torchrl-skills skills-pipeline --preset cpu`` (robosuite, about 25 min on 2 cores), ``--preset table1`` (the full
+Table-1 protocol at CPU scale on robosuite, <= 150 min) or ``--preset libero90`` (Paper A's own benchmark and
+protocol on LIBERO-90, for GPUs, run in the LIBERO profile: ``scripts/with_libero.sh``; ``--preset libero-smoke``
+is its CPU-sized form).
 
 1. Collects scripted-expert demos (torchrl_skills.envs.experts) of the pretraining tasks and of the held-out tasks
    into one :class:`~torchrl_skills.data.DemoDataset`, with the task-agnostic slot object state and the expert's
-   phase per step (skipped when the dataset is already there).
+   phase per step (skipped when the dataset is already there). With ``libero_dir`` it imports the LIBERO HDF5 files
+   of those tasks instead (:func:`~torchrl_skills.data.import_libero`).
 2. Pretrains the skill model and the multitask BC policy on the pretraining tasks (once, or once per seed), with
    checkpoints at the pretraining sizes (PT) of ``pretrain_epochs``.
 3. For each seed, held-out task and PT, finetunes: parameterized skills, BC from its pretraining, and BC without
@@ -169,6 +172,16 @@ class SkillsPipelineConfig:
     """Bootstrap resamples of the 95 % intervals (seeds within task, rollouts within cell)."""
     log_backend: str = "wandb"
     """Logger of every stage: "wandb" (offline), "csv" or "none"."""
+    libero_dir: str = ""
+    """A directory of LIBERO HDF5 files (``<TASK>_demo.hdf5``, e.g. LIBERO's ``libero_90/``): stage 1 imports the
+    files of collect.train_tasks and collect.heldout_tasks (``libero/<suite>/<TASK>``) into <run_dir>/demos
+    instead of collecting robosuite demos (empty = collect)."""
+    train_demos: int = 0
+    """Pretrain on the first N demos of each pretraining task (0 = all; LIBERO: 45)."""
+    val_demos: int = 0
+    """The next N demos of each task after the training ones (train_demos, collect.heldout_demos) are validation
+    demos: pretraining and finetuning log their loss after every epoch (val/*), and the segmentation figure and
+    scores use them (LIBERO: 5, demos 45-49; 0 = none)."""
     report_only: bool = False
     """Train and evaluate nothing: write the table from the cells that have finished (a progress report of a long
     run, e.g. while other processes run the missing cells); the missing cells are listed."""
@@ -195,6 +208,16 @@ class SkillsPipelineConfig:
                     )
         if self.log_backend not in ("wandb", "csv", "none"):
             raise ValueError(f"log_backend must be 'wandb', 'csv' or 'none', got {self.log_backend!r}")
+        if self.train_demos < 0 or self.val_demos < 0:
+            raise ValueError(f"train_demos and val_demos must be >= 0, got {self.train_demos}, {self.val_demos}")
+        if self.val_demos and not (self.train_demos and self.collect.heldout_demos):
+            raise ValueError(
+                f"val_demos={self.val_demos} needs train_demos > 0 and collect.heldout_demos > 0 (got "
+                f"{self.train_demos}, {self.collect.heldout_demos}): the validation demos are the ones after the "
+                "training demos of each task (LIBERO: train_demos=45 collect.heldout_demos=45 val_demos=5)")
+        if self.libero_dir and self.demos:
+            raise ValueError(f"give libero_dir (LIBERO files to import) or demos (an imported dataset), not both: "
+                             f"libero_dir={self.libero_dir!r}, demos={self.demos!r}")
 
 
 def _cpu_sizes(num_tasks: int):
@@ -296,7 +319,72 @@ def paper() -> SkillsPipelineConfig:
     )
 
 
-PRESETS = {"smoke": smoke, "cpu": cpu, "table1": table1, "cpu-pixels": cpu_pixels, "paper": paper}
+def _libero_tasks(names) -> list[str]:
+    return [f"libero/libero_90/{n}" for n in names]
+
+
+def libero90() -> SkillsPipelineConfig:
+    """Paper A's Table 1 on LIBERO-90, its protocol and sizes (GPU, in the LIBERO profile): the LIBERO-90 files in
+    ``libero_90/`` imported once; pretraining on the 80 tasks outside Appendix B (demos 0-44, 45-49 validate), 20
+    epochs with a checkpoint every 5 (PT = 5, 10, 15, 20), 3 seeds pretrained separately; for each of the 10
+    held-out tasks of Appendix B, finetuning each method separately for 20 epochs of batch 2 (demos 0-44; the
+    paper finetunes on all 50, `collect.heldout_demos=50 val_demos=0`), 20 rollouts after every epoch with
+    LIBERO's protocol (<= 600 steps, rollout i from init state i mod 50, 5 settle steps, 128² images). That is
+    3 seeds x 10 tasks x 13 cells x 20 epochs x 20 rollouts: raise eval.workers on a machine with cores to spare."""
+    from torchrl_skills.envs.libero import paper_a_libero_split
+    from torchrl_skills.recipes.pretrain_skills import LIBERO_90_TASKS, LIBERO_TRAIN_DEMOS, LIBERO_VAL_DEMOS
+
+    train, held = paper_a_libero_split()
+    cuda = dict(device="cuda")
+    return SkillsPipelineConfig(
+        run_dir="runs/libero90", libero_dir="libero_90", train_demos=LIBERO_TRAIN_DEMOS, val_demos=LIBERO_VAL_DEMOS,
+        collect=CollectConfig(train_tasks=_libero_tasks(train), heldout_tasks=_libero_tasks(held), demos_per_task=50,
+                              heldout_demos=LIBERO_TRAIN_DEMOS, horizon=600,
+                              cameras=["agentview", "robot0_eye_in_hand"], image_size=128),
+        skill_model=_model_config(num_tasks=LIBERO_90_TASKS), bc_model=BCModelConfig(num_tasks=LIBERO_90_TASKS),
+        prise_model=_prise_model_config(num_tasks=LIBERO_90_TASKS),
+        prise_pretrain=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, **cuda),
+        prise_finetune=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, **cuda),
+        pretrain=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, **cuda), pretrain_epochs=[5, 10, 15, 20],
+        finetune=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, **cuda),
+        pretrain_batch_size=3, finetune_batch_size=2, seeds=[95, 96, 97], pretrain_per_seed=True,
+        eval=EvalConfig(num_rollouts=20, max_steps=600, image_size=128, every=1, seed=0, seeding="offset"),
+    )
+
+
+def libero_smoke() -> SkillsPipelineConfig:
+    """Minutes on CPU, in the LIBERO profile: libero90's chain on 2 tasks (the first pretraining task and the first
+    held-out task of Paper A's split, their files in ``libero_90/``; 2 training + 1 validation demo each), tiny
+    models on both 128² cameras, 2 + 1 epochs, 1 seed, 2 LIBERO-protocol rollouts of at most 10 steps per cell."""
+    from torchrl_skills.envs.libero import paper_a_libero_split
+    from torchrl_skills.modules.prise import PriseModelConfig
+    from torchrl_skills.recipes.pretrain_skills import LIBERO_90_TASKS, _libero_smoke_model
+
+    train, held = paper_a_libero_split()
+    skill = _libero_smoke_model(LIBERO_90_TASKS)
+    prise = PriseModelConfig(
+        camera="conv", camera_dim=8, state_dim=9, object_state_dim=0, num_tasks=LIBERO_90_TASKS, task_embed_dim=4,
+        latent_dim=16, history=4, transformer_layers=1, transformer_heads=2, transformer_ff=32, hidden_dim=32,
+        num_codes=10, decoder_hidden=(32,), n_components=1, min_scale=0.05, token_hidden=(32,),
+    )
+    one = lambda epochs: OptimConfig(epochs=epochs, lr=1e-3, checkpoint_every=1, num_threads=1)  # noqa: E731
+    return SkillsPipelineConfig(
+        run_dir="runs/libero-smoke/skills-pipeline", libero_dir="libero_90", train_demos=2, val_demos=1,
+        collect=CollectConfig(train_tasks=_libero_tasks(train[:1]), heldout_tasks=_libero_tasks(held[:1]),
+                              demos_per_task=3, heldout_demos=2, horizon=600,
+                              cameras=["agentview", "robot0_eye_in_hand"], image_size=128),
+        skill_model=skill, bc_model=BCModelConfig.like(skill), prise_model=prise,
+        prise_loss=_prise_loss_config(decoder_weight=1.0),
+        prise_bpe=_prise_bpe_config(vocab_size=40, min_frequency=2, max_token_length=8),
+        prise_pretrain=one(2), prise_finetune=one(1), pretrain=one(2), finetune=one(1),
+        pretrain_batch_size=2, finetune_batch_size=1, seeds=[95], pretrain_per_seed=False,
+        eval=EvalConfig(num_rollouts=2, max_steps=10, image_size=128, every=1, seed=0, seeding="offset"),
+        bootstrap=200, log_backend="none",
+    )
+
+
+PRESETS = {"smoke": smoke, "cpu": cpu, "table1": table1, "cpu-pixels": cpu_pixels, "paper": paper,
+           "libero90": libero90, "libero-smoke": libero_smoke}
 
 
 # ----------------------------------------------------------------------------- stage 1: demos
@@ -320,6 +408,47 @@ def collect_demos(cfg: CollectConfig, root: Path) -> dict:
     return out
 
 
+def import_libero_demos(cfg: SkillsPipelineConfig, root: Path) -> dict:
+    """Import the LIBERO HDF5 files of every task of ``cfg.collect`` from ``cfg.libero_dir`` into ``root`` (once:
+    a dataset already there with the same tasks is reused). A task ``libero/<suite>/<TASK>`` is read from
+    ``<libero_dir>/<TASK>_demo.hdf5``; in the dataset it is named ``<TASK>``.
+
+    Raises:
+        FileNotFoundError: a task's file is missing (the message names the files and the directory).
+        ValueError: a task is not a LIBERO task, or ``root`` holds a dataset of other tasks.
+    """
+    from torchrl_skills.data import DemoDataset, import_libero
+    from torchrl_skills.envs.registry import get_task
+
+    start = time.time()
+    tasks = cfg.collect.train_tasks + cfg.collect.heldout_tasks
+    specs = [get_task(t) for t in tasks]
+    bad = [s.name for s in specs if s.suite != "libero"]
+    if bad:
+        raise ValueError(f"libero_dir={cfg.libero_dir!r} imports LIBERO files, but {bad} are not LIBERO tasks; "
+                         "name the tasks libero/<suite>/<TASK>")
+    names = [_short(s.name) for s in specs]
+    directory = Path(cfg.libero_dir)
+    files = [directory / f"{n}_demo.hdf5" for n in names]
+    missing = [f.name for f in files if not f.is_file()]
+    if missing:
+        raise FileNotFoundError(
+            f"libero_dir={str(directory)!r}: {len(missing)} of {len(files)} LIBERO files are missing: "
+            f"{', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}; point libero_dir at the folder of "
+            "LIBERO's <TASK>_demo.hdf5 files (e.g. LIBERO's datasets/libero_90)")
+    if (root / "metadata.json").exists() or root.exists() and any(root.iterdir()):
+        ds = DemoDataset.open(root)
+        have = sorted(t["name"] for t in ds.metadata["tasks"])
+        if have != sorted(names):
+            raise ValueError(f"{root} holds a dataset of other tasks ({len(have)} tasks, e.g. {have[:2]}); remove it "
+                             "or set run_dir=... to import these LIBERO files afresh")
+        log.info("skills-pipeline stage 1/4: reusing the LIBERO import at %s (%d tasks)", root, len(names))
+        return {"root": str(root), "imported": False, "files": len(files), "wall_time_s": 0.0}
+    log.info("skills-pipeline stage 1/4: importing %d LIBERO files from %s into %s", len(files), directory, root)
+    import_libero(files, root)
+    return {"root": str(root), "imported": True, "files": len(files), "wall_time_s": round(time.time() - start, 1)}
+
+
 def _registry_name(task: str) -> str:
     from torchrl_skills.envs.registry import get_task
 
@@ -327,17 +456,27 @@ def _registry_name(task: str) -> str:
 
 
 def _short(task: str) -> str:
-    return task.split("/", 1)[-1]
+    return task.rsplit("/", 1)[-1]
+
+
+def _dataset_name(task: str, names: set[str]) -> str:
+    """``task``'s name in a dataset's task table ``names``: its registry name (collected demos) or its last part
+    (imported LIBERO files are named by file, ``<TASK>``)."""
+    full = _registry_name(task)
+    for cand in (full, _short(full)):
+        if cand in names:
+            return cand
+    raise ValueError(f"task {task!r} is not in the demo dataset (its tasks: {sorted(names)[:5]}{' ...' if len(names) > 5 else ''})")
 
 
 # ----------------------------------------------------------------------------- stages 2-4
-def _eval_cfg(cfg: SkillsPipelineConfig, task: str) -> EvalConfig:
+def _eval_cfg(cfg: SkillsPipelineConfig, task: str, dataset_task: str = "") -> EvalConfig:
     from torchrl_skills.envs.registry import get_task
 
     spec = get_task(task)
     ev = copy.deepcopy(cfg.eval)
     ev.task = spec.name
-    ev.dataset_task = spec.name
+    ev.dataset_task = dataset_task or spec.name
     ev.cameras = list(cfg.collect.cameras)
     ev.image_size = cfg.collect.image_size
     ev.object_state_dim = 23 if cfg.collect.object_state_layout == "raw" else 0
@@ -352,7 +491,12 @@ def resolved(cfg: SkillsPipelineConfig) -> dict:
         ev = _eval_cfg(cfg, task)
         out[ev.task] = {"cameras": ev.cameras, "image_size": ev.image_size, "max_steps": ev.max_steps,
                         "object_state_dim": ev.object_state_dim, "rollouts": ev.num_rollouts}
-    return {"eval": out, "demos": cfg.demos or str(Path(cfg.run_dir) / "demos")}
+    out = {"eval": out, "demos": cfg.demos or str(Path(cfg.run_dir) / "demos")}
+    if cfg.libero_dir:
+        out["import"] = {"libero_dir": cfg.libero_dir, "files": len(cfg.collect.train_tasks) + len(cfg.collect.heldout_tasks)}
+    out["demos_per_task"] = {"pretrain": cfg.train_demos or "all", "finetune": cfg.collect.heldout_demos or "all",
+                             "validation": cfg.val_demos}
+    return out
 
 
 def _optim(o: OptimConfig, seed: int) -> OptimConfig:
@@ -379,6 +523,10 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     if cfg.demos or cfg.report_only:
         demos = Path(cfg.demos) if cfg.demos else run / "demos"
         collected = {"root": str(demos), "collected": False}
+    elif cfg.libero_dir:
+        demos = run / "demos"
+        collected = import_libero_demos(cfg, demos)
+        collected["collected"] = False
     else:
         demos = run / "demos"
         log.info("skills-pipeline stage 1/4: collecting demos into %s", demos)
@@ -394,8 +542,10 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     collected["package_versions"] = ds_all.metadata.get("package_versions", {})
     log.info("skills-pipeline: demos %s (%d episodes, content hash %s)", demos, ds_all.num_episodes,
              collected["content_hash"])
+    names = {t["name"] for t in ds_all.metadata["tasks"]}
     data = lambda tasks, bs, n=0: DataConfig(  # noqa: E731
-        root=str(demos), tasks=[_registry_name(t) for t in tasks], batch_size=bs, num_demos=n)
+        root=str(demos), tasks=[_dataset_name(t, names) for t in tasks], batch_size=bs, num_demos=n,
+        val_demos=cfg.val_demos if n else 0)
     held = [_registry_name(t) for t in cfg.collect.heldout_tasks]
     pre_seeds = cfg.seeds if cfg.pretrain_per_seed else cfg.seeds[:1]
     pts = cfg.pretrain_epochs or [cfg.pretrain.epochs]
@@ -408,7 +558,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     for seed in ([] if cfg.report_only else pre_seeds):
         if "skills" in cfg.methods:
             pc = pretrain_skills.PretrainSkillsConfig(
-                data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size), model=copy.deepcopy(cfg.skill_model),
+                data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size, cfg.train_demos), model=copy.deepcopy(cfg.skill_model),
                 loss=copy.deepcopy(cfg.skill_loss), optim=_optim(cfg.pretrain, seed),
                 log=LogConfig(run_dir=str(run / "pretrain-skills" / f"seed{seed}"), backend=cfg.log_backend),
                 segmentation_demos=0,
@@ -416,14 +566,14 @@ def main(cfg: SkillsPipelineConfig) -> dict:
             pre["skills"][seed] = pretrain_skills.main(pc)
         if "bc" in cfg.methods:
             bc = train_bc.TrainBCConfig(
-                stage="pretrain", data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size),
+                stage="pretrain", data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size, cfg.train_demos),
                 model=copy.deepcopy(cfg.bc_model), optim=_optim(cfg.pretrain, seed),
                 log=LogConfig(run_dir=str(run / "pretrain-bc" / f"seed{seed}"), backend=cfg.log_backend),
             )
             pre["bc"][seed] = train_bc.main(bc)
         if "prise" in cfg.methods:
             pp = pretrain_prise.PretrainPriseConfig(
-                data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size), model=copy.deepcopy(cfg.prise_model),
+                data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size, cfg.train_demos), model=copy.deepcopy(cfg.prise_model),
                 loss=copy.deepcopy(cfg.prise_loss), bpe=copy.deepcopy(cfg.prise_bpe), optim=_optim(cfg.prise_pretrain, seed),
                 log=LogConfig(run_dir=str(run / "pretrain-prise" / f"seed{seed}"), backend=cfg.log_backend),
             )
@@ -442,7 +592,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     missing = []
     for i, (seed, task, method, pt) in enumerate(cells):
         pseed = seed if cfg.pretrain_per_seed else pre_seeds[0]
-        ev = _eval_cfg(cfg, task)
+        ev = _eval_cfg(cfg, task, _dataset_name(task, names))
         label = _label(method, pt, pts)
         cell_dir = run / "finetune" / method / _short(task) / (f"pt{pt}" if method != "bc_untrained" else "") / f"seed{seed}"
         if cfg.report_only:
@@ -498,7 +648,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
         log.info("skills-pipeline: %d of %d cells have not finished: %s", len(missing), len(cells), ", ".join(missing))
     seg = {}
     if "skills" in cfg.methods and (run / "pretrain-skills" / f"seed{pre_seeds[0]}" / "checkpoints").exists():
-        seg = _segmentation(run / "pretrain-skills" / f"seed{pre_seeds[0]}", demos, cfg, run / "segmentation.png")
+        seg = _segmentation(run / "pretrain-skills" / f"seed{pre_seeds[0]}", demos, cfg, run / "segmentation.png", names)
     rollout_segments = {f"{_short(k[1])}/{k[3]}/{k[0]}": o.get("rollout_segments", {})
                         for k, o in finetune_out.items() if k[2] == "skills"}
     timings["total_s"] = round(time.time() - start, 1)
@@ -568,13 +718,19 @@ def _paired_tests(table, cfg: SkillsPipelineConfig, pts: list[int]) -> dict:
     return out
 
 
-def _segmentation(pretrain_dir: Path, demos: Path, cfg: SkillsPipelineConfig, path: Path) -> dict:
-    """Figure 2 and the segmentation scores from the pretrained skill model, over the demos of every task."""
+def _segmentation(pretrain_dir: Path, demos: Path, cfg: SkillsPipelineConfig, path: Path, names: set[str]) -> dict:
+    """Figure 2 and the segmentation scores from the pretrained skill model, over the demos of every task (its
+    validation demos when ``cfg.val_demos``)."""
     from torchrl_skills.data import DemoDataset
 
     model, _ = finetune_skills.load_skill_model(pretrain_dir)
-    ds = DemoDataset.open(demos)
-    n = len(cfg.collect.train_tasks) + len(cfg.collect.heldout_tasks)
+    tasks = cfg.collect.train_tasks + cfg.collect.heldout_tasks
+    ds = DemoDataset.open(demos).filter(tasks=[_dataset_name(t, names) for t in tasks])
+    if cfg.val_demos:
+        # finetuning and pretraining read the same number of demos per task in the presets; take the larger
+        start = max(cfg.train_demos, cfg.collect.heldout_demos)
+        ds = ds.demo_range(start, start + cfg.val_demos)
+    n = len(tasks)
     return pretrain_skills.segmentation_report(model, ds, path.parent, num_demos=min(n, 8), name=path.name)
 
 
@@ -632,9 +788,12 @@ class _SpentTime:
 
 def _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent=None) -> str:
     held = ", ".join(_short(t) for t in cfg.collect.heldout_tasks)
+    train = cfg.collect.train_tasks
+    train_text = (", ".join(_short(t) for t in train) if len(train) <= 12
+                  else f"{len(train)} tasks ({', '.join(_short(t) for t in train[:2])}, ...)")
     lines = [
         "# skills-pipeline results", "",
-        f"Pretraining tasks: {', '.join(_short(t) for t in cfg.collect.train_tasks)}; held out: {held}; seeds: "
+        f"Pretraining tasks: {train_text}; held out: {held}; seeds: "
         f"{cfg.seeds}; {cfg.eval.num_rollouts} rollouts per evaluation.", "",
         "```", _format_table(table, summary, paired) if len(table) else "(no evaluations)", "```", "",
         "Mean success averages tasks, seeds and evaluated finetuning epochs (Table 1's convention); T-CV is the "

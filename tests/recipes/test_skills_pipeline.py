@@ -113,3 +113,76 @@ def test_pipeline_smoke_collects_real_demos(tmp_path):
     assert ds.num_episodes == 2
     _check_outputs(out, tmp_path / "pipe", ["skills", "bc", "bc_untrained", "prise"], [95])
     assert out["pretrain_segments"]["vs_phases"]["num_episodes"] == 2
+
+
+# ------------------------------------------------------------------ LIBERO (issue 13): files → import → Table-1 chain
+def _libero_files(directory, cfg, demos=3):
+    from torchrl_skills.testing import write_libero_hdf5
+
+    directory.mkdir(parents=True, exist_ok=True)
+    for i, task in enumerate(cfg.collect.train_tasks + cfg.collect.heldout_tasks):
+        name = task.rsplit("/", 1)[-1]
+        write_libero_hdf5(directory / f"{name}_demo.hdf5", demos, lengths=[7, 6, 5][:demos], seed=i,
+                          language=name.split("_", 2)[2].replace("_", " "))
+
+
+def test_libero_smoke_pipeline_imports_the_files_and_validates_on_the_held_out_demos(tmp_path):
+    """Without LIBERO installed, the libero-smoke chain up to the rollouts (eval.every=0): the LIBERO files are
+    imported once, every stage trains on demos 0-1 of its task and logs the loss on demo 2 (val_demos=1)."""
+    import torch
+
+    from torchrl_skills.data import DemoDataset
+
+    cfg = make_config("skills-pipeline", "libero-smoke", [f"run_dir={tmp_path / 'pipe'}",
+                                                           f"libero_dir={tmp_path / 'libero_90'}", "eval.every=0"])
+    cfg.methods = ["skills", "bc", "prise"]
+    _libero_files(tmp_path / "libero_90", cfg)
+    out = S.main(cfg)
+    assert out["demos"]["imported"] is True and out["demos"]["files"] == 2
+    ds = DemoDataset.open(tmp_path / "pipe" / "demos")
+    held = cfg.collect.heldout_tasks[0].rsplit("/", 1)[-1]
+    assert held in {t["name"] for t in ds.metadata["tasks"]} and ds.num_episodes == 6
+    run = tmp_path / "pipe"
+    for stage in ("pretrain-skills", "pretrain-bc", "pretrain-prise",
+                  f"finetune/skills/{held}/pt2", f"finetune/bc/{held}/pt2", f"finetune/prise/{held}/pt2"):
+        ckpts = sorted((run / stage.split("/pt")[0] / (f"pt{stage.split('/pt')[1]}" if "/pt" in stage else "")
+                        / "seed95" / "checkpoints").glob("ckpt_*.pt"))
+        last = torch.load(ckpts[-1], weights_only=False)["history"][-1]
+        assert math.isfinite(last["val_loss"]) and "loss" in last, stage
+    # the segmentation scores the validation demos: demo 2 of each task, 5 steps long (the training ones: 7 and 6)
+    assert out["pretrain_segments"]["mean_episode_length"] == 5
+    # a rerun reuses the import
+    again = S.main(cfg)
+    assert again["demos"]["imported"] is False and again["demos"]["content_hash"] == out["demos"]["content_hash"]
+
+
+def test_libero_pipeline_errors_name_what_is_missing(tmp_path):
+    cfg = make_config("skills-pipeline", "libero-smoke", [f"run_dir={tmp_path / 'pipe'}",
+                                                           f"libero_dir={tmp_path / 'nowhere'}"])
+    with pytest.raises(FileNotFoundError, match=r"2 of 2 LIBERO files are missing: KITCHEN_SCENE.*_demo\.hdf5"):
+        S.main(cfg)
+    with pytest.raises(ValueError, match="needs train_demos > 0"):
+        make_config("skills-pipeline", "libero-smoke", ["train_demos=0"])
+    bad = make_config("skills-pipeline", "libero-smoke", [f"run_dir={tmp_path / 'p2'}", f"libero_dir={tmp_path}",
+                                                          "collect.train_tasks=[robosuite/Lift]"])
+    with pytest.raises(ValueError, match=r"\['robosuite/Lift'\] are not LIBERO tasks"):
+        S.main(bad)
+
+
+def test_libero90_preset_is_paper_a_protocol():
+    """Paper A §4 and Appendix B/C: 80 pretraining + 10 held-out LIBERO-90 tasks, PT 5/10/15/20, seeds 95-97
+    pretrained separately, 20 finetuning epochs of batch 2 each evaluated with 20 LIBERO-protocol rollouts."""
+    from torchrl_skills.envs.libero import PAPER_A_LIBERO_HELDOUT
+
+    cfg = make_config("skills-pipeline", "libero90")
+    assert len(cfg.collect.train_tasks) == 80 and [t.rsplit("/", 1)[-1] for t in cfg.collect.heldout_tasks] == list(
+        PAPER_A_LIBERO_HELDOUT)
+    assert all(t.startswith("libero/libero_90/") for t in cfg.collect.train_tasks + cfg.collect.heldout_tasks)
+    assert cfg.pretrain_epochs == [5, 10, 15, 20] and cfg.pretrain.epochs == 20 and cfg.finetune.epochs == 20
+    assert cfg.seeds == [95, 96, 97] and cfg.pretrain_per_seed
+    assert (cfg.pretrain_batch_size, cfg.finetune_batch_size, cfg.pretrain.lr) == (3, 2, 3e-4)
+    assert (cfg.train_demos, cfg.collect.heldout_demos, cfg.val_demos) == (45, 45, 5)
+    ev = cfg.eval
+    assert (ev.num_rollouts, ev.max_steps, ev.image_size, ev.every, ev.seed, ev.seeding) == (20, 600, 128, 1, 0, "offset")
+    assert cfg.skill_model.num_tasks == 90 and cfg.skill_model.camera == "resnet18"
+    assert S.resolved(cfg)["import"] == {"libero_dir": "libero_90", "files": 90}
