@@ -56,6 +56,107 @@ def _scale(raw: torch.Tensor, min_scale: float) -> torch.Tensor:
     return F.softplus(raw) + min_scale
 
 
+class _GRULayerFn(torch.autograd.Function):
+    """One unidirectional GRU layer over ``x [N, T, D]`` from ``h0 [N, H]``, with a hand-written backward (CPU).
+
+    The maths is ``nn.GRU``'s: ``r, z = σ(W_i{r,z} x + b_i{r,z} + W_h{r,z} h + b_h{r,z})``,
+    ``n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn))``, ``h' = (1 − z) ⊙ n + z ⊙ h``. Autograd over ``aten::gru`` on
+    a CPU builds every weight gradient one time step at a time (a rank-N update of a 3H × H matrix and an ``add_``
+    per step, the GRU backward's main cost at width 1024); here the time loop carries only the hidden-state
+    gradient (one ``mm`` per step) and the input, weight and bias gradients are one GEMM (or sum) each over all
+    steps. Returns the outputs ``[N, T, H]`` (a batch-first view of time-major storage).
+    """
+
+    @staticmethod
+    def forward(ctx, x, h0, w_ih, w_hh, b_ih, b_hh):
+        N, T, D = x.shape
+        H = w_hh.shape[1]
+        # time-major buffers, so that every step reads and writes contiguous rows
+        gi = torch.addmm(b_ih, x.transpose(0, 1).reshape(T * N, D), w_ih.t()).view(T, N, 3 * H)
+        gh = x.new_empty(T, N, 3 * H)
+        rz = x.new_empty(T, N, 2 * H)
+        n = x.new_empty(T, N, H)
+        out = x.new_empty(T, N, H)
+        h = h0
+        w_hh_t = w_hh.t()
+        for t in range(T):
+            ght = torch.addmm(b_hh, h, w_hh_t, out=gh[t])
+            rzt = torch.sigmoid(gi[t, :, : 2 * H] + ght[:, : 2 * H], out=rz[t])
+            nt = torch.tanh(torch.addcmul(gi[t, :, 2 * H:], rzt[:, :H], ght[:, 2 * H:]), out=n[t])
+            h = torch.addcmul(nt, rzt[:, H:], h - nt, out=out[t])
+        ctx.save_for_backward(x, h0, w_ih, w_hh, out, gh, rz, n)
+        return out.transpose(0, 1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, d_out):
+        x, h0, w_ih, w_hh, out, gh, rz, n = ctx.saved_tensors
+        N, T, D = x.shape
+        H = w_hh.shape[1]
+        h_prev = torch.cat([h0.unsqueeze(0), out[:-1]], 0)  # [T, N, H]
+        r, z, ghn = rz[..., :H], rz[..., H:], gh[..., 2 * H:]
+        a_n = (1 - n * n) * (1 - z)  # dh -> d(pre-activation of n)
+        a_z = (h_prev - n) * z * (1 - z)  # dh -> d(pre-activation of z)
+        a_r = ghn * r * (1 - r)  # d(pre-activation of n) -> d(pre-activation of r)
+        d_out = d_out.transpose(0, 1)
+        d_gi = x.new_empty(T, N, 3 * H)
+        d_gh = x.new_empty(T, N, 3 * H)
+        dh = torch.zeros_like(h0)
+        for t in range(T - 1, -1, -1):
+            dh = dh + d_out[t]
+            dpn = torch.mul(dh, a_n[t], out=d_gi[t, :, 2 * H:])
+            torch.mul(dpn, r[t], out=d_gh[t, :, 2 * H:])
+            torch.mul(dpn, a_r[t], out=d_gh[t, :, :H])
+            torch.mul(dh, a_z[t], out=d_gh[t, :, H: 2 * H])
+            dh = torch.addmm(dh * z[t], d_gh[t], w_hh)
+        d_gi[..., : 2 * H] = d_gh[..., : 2 * H]
+        d_gi2, d_gh2 = d_gi.view(T * N, 3 * H), d_gh.view(T * N, 3 * H)
+        dx = (d_gi2 @ w_ih).view(T, N, D).transpose(0, 1) if ctx.needs_input_grad[0] else None
+        dw_ih = d_gi2.t() @ x.transpose(0, 1).reshape(T * N, D)
+        dw_hh = d_gh2.t() @ h_prev.view(T * N, H)
+        return dx, dh, dw_ih, dw_hh, d_gi2.sum(0), d_gh2.sum(0)
+
+
+def _gru_layer(x, h0, w_ih, w_hh, b_ih, b_hh, reverse_index=None):
+    """One GRU layer (``nn.GRU``'s maths) over ``x [N, T, D]`` from ``h0 [N, H]`` → ``[N, T, H]``.
+
+    On a CPU with gradients it runs :class:`_GRULayerFn`; otherwise one ``aten::gru`` call (cuDNN on a GPU).
+    """
+    if b_ih is None:
+        b_ih = w_ih.new_zeros(w_ih.shape[0])
+        b_hh = w_hh.new_zeros(w_hh.shape[0])
+    if x.device.type == "cpu" and torch.is_grad_enabled() and any(
+        t.requires_grad for t in (x, h0, w_ih, w_hh, b_ih, b_hh)
+    ):
+        return _GRULayerFn.apply(x, h0, w_ih, w_hh, b_ih, b_hh)
+    out, _ = torch._VF.gru(x, h0.unsqueeze(0), [w_ih, w_hh, b_ih, b_hh], True, 1, 0.0, False, False, True)
+    return out
+
+
+def _gru_weights(gru: nn.GRU, layer: int, suffix: str = "") -> list:
+    names = ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
+    return [getattr(gru, f"{n}_l{layer}{suffix}") if gru.bias or n.startswith("weight") else None for n in names]
+
+
+def _run_gru(gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor | None = None):
+    """A unidirectional batch-first ``nn.GRU`` call, ``x [N, T, D]``, ``h0 [layers, N, H]`` or None → (out, hn).
+
+    Same parameters and maths as ``gru(x, h0)``; on a CPU in training, each layer is :func:`_gru_layer`.
+    """
+    if x.device.type != "cpu" or not torch.is_grad_enabled():
+        return gru(x, h0)
+    N = x.shape[0]
+    if h0 is None:
+        h0 = x.new_zeros(gru.num_layers, N, gru.hidden_size)
+    inp, hn = x, []
+    for layer in range(gru.num_layers):
+        if layer > 0 and gru.dropout > 0 and gru.training:
+            inp = F.dropout(inp, gru.dropout, True)
+        inp = _gru_layer(inp, h0[layer], *_gru_weights(gru, layer))
+        hn.append(inp[:, -1])
+    return inp, torch.stack(hn, 0)
+
+
 def _masked_bigru(gru: nn.GRU, x: torch.Tensor, mask: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     """A bidirectional ``nn.GRU`` over right-padded rows, as ``pack_padded_sequence`` would run it, without packing.
 
@@ -63,9 +164,8 @@ def _masked_bigru(gru: nn.GRU, x: torch.Tensor, mask: torch.Tensor, lengths: tor
     them); the reverse direction runs forward over each row with its valid prefix reversed in place (padding then
     again comes last), and its outputs are reversed back. Padded inputs are zeroed first (so that non-finite
     padding cannot reach the gradients) and padded outputs are zero, as ``pad_packed_sequence`` writes them.
-    Same parameters and the same maths as the packed call, but each direction is one dense ``aten::gru`` call:
-    on a CPU the packed call's per-step batch slicing costs several times the GRU itself (measured in
-    docs/skills-model.md).
+    Same parameters and the same maths as the packed call, but each direction is one dense GRU layer
+    (:func:`_gru_layer`): on a CPU the packed call's per-step batch slicing costs several times the GRU itself.
 
     Shapes: ``x [N, T, D]``, ``mask [N, T]`` (bool, a prefix per row), ``lengths [N]`` → ``[N, T, 2H]``.
     """
@@ -76,19 +176,13 @@ def _masked_bigru(gru: nn.GRU, x: torch.Tensor, mask: torch.Tensor, lengths: tor
     rev = torch.where(ar < L, L - 1 - ar, ar).unsqueeze(-1)  # [N, T, 1]: reverses each valid prefix (an involution)
     m = mask.unsqueeze(-1)
     inp = torch.where(m, x, torch.zeros((), dtype=x.dtype, device=x.device))
-    h0 = x.new_zeros(1, N, H)
-    names = ("weight_ih", "weight_hh", "bias_ih", "bias_hh") if gru.bias else ("weight_ih", "weight_hh")
-    drop = gru.dropout if gru.training else 0.0
+    h0 = x.new_zeros(N, H)
     for layer in range(gru.num_layers):
-        outs = []
-        for sfx in ("", "_reverse"):
-            w = [getattr(gru, f"{n}_l{layer}{sfx}") for n in names]
-            xi = inp if not sfx else inp.gather(1, rev.expand(N, T, inp.shape[-1]))
-            o, _ = torch._VF.gru(xi, h0, w, gru.bias, 1, 0.0, gru.training, False, True)
-            outs.append(o if not sfx else o.gather(1, rev.expand(N, T, H)))
-        inp = torch.cat(outs, -1)
-        if drop > 0 and layer < gru.num_layers - 1:
-            inp = F.dropout(inp, drop, True)
+        if layer > 0 and gru.dropout > 0 and gru.training:
+            inp = F.dropout(inp, gru.dropout, True)
+        fwd = _gru_layer(inp, h0, *_gru_weights(gru, layer))
+        bwd = _gru_layer(inp.gather(1, rev.expand(N, T, inp.shape[-1])), h0, *_gru_weights(gru, layer, "_reverse"))
+        inp = torch.cat([fwd, bwd.gather(1, rev.expand(N, T, H))], -1)
     return torch.where(m, inp, torch.zeros((), dtype=inp.dtype, device=inp.device))
 
 
@@ -207,7 +301,7 @@ class _CausalGRU(nn.Module):
         lead, (T, D_in) = x.shape[:-2], x.shape[-2:]
         xf = x.reshape(-1, T, D_in)
         h0 = None if hidden is None else hidden.reshape(-1, *self.hidden_shape).transpose(0, 1).contiguous()
-        out, hn = self.gru(xf, h0)
+        out, hn = _run_gru(self.gru, xf, h0)
         return out.reshape(*lead, T, out.shape[-1]), hn.transpose(0, 1).reshape(*lead, *self.hidden_shape)
 
 
