@@ -265,6 +265,9 @@ def _require_libero():
     _activate_libero_path()
     if importlib.util.find_spec("libero") is None:
         raise MissingDependencyError(f"LIBERO is not importable in this process; {INSTALL_HINT}")
+    from torchrl_skills.envs.robosuite import quiet_robosuite_logs
+
+    quiet_robosuite_logs()  # robosuite 1.4 logs its warnings twice too (its handler, then the root's)
     import robosuite
 
     version = str(getattr(robosuite, "__version__", "unknown"))
