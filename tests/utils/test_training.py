@@ -158,6 +158,16 @@ def test_fit_model_checkpoint_round_trip_and_kind_check(tmp_path):
     assert not torch.equal(loaded.weight, model.weight)  # epoch 1 weights, before the second step
     with pytest.raises(ValueError, match="not a train-toy checkpoint"):
         load_model_checkpoint(tmp_path, "other", build, recipe="train-toy")
+    # the file is read once (it used to be read a second time to load the weights)
+    reads = []
+    real = torch.load
+    torch.load = lambda *a, **k: reads.append(a[0]) or real(*a, **k)
+    try:
+        again, _ = load_model_checkpoint(tmp_path, "toy", build, epoch=1)
+    finally:
+        torch.load = real
+    assert len(reads) == 1, reads
+    torch.testing.assert_close(again.weight, loaded.weight)
 
 
 def test_a_changed_config_is_refused_on_rerun(tmp_path):

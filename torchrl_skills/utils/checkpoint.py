@@ -22,7 +22,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-__all__ = ["save_checkpoint", "load_checkpoint", "latest_checkpoint", "resume_checkpoint", "get_rng_state",
+__all__ = ["save_checkpoint", "load_checkpoint", "apply_checkpoint", "latest_checkpoint", "resume_checkpoint", "get_rng_state",
            "set_rng_state", "CorruptCheckpointError", "check_device"]
 
 log = logging.getLogger(__name__)
@@ -126,7 +126,20 @@ def load_checkpoint(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    payload = read_checkpoint(path, map_location=map_location)
+    return apply_checkpoint(read_checkpoint(path, map_location=map_location), path, modules, optimizers,
+                            restore_rng=restore_rng)
+
+
+def apply_checkpoint(
+    payload: dict,
+    path: str | os.PathLike,
+    modules: Mapping[str, torch.nn.Module] | None = None,
+    optimizers: Mapping[str, torch.optim.Optimizer] | None = None,
+    *,
+    restore_rng: bool = True,
+) -> dict:
+    """:func:`load_checkpoint` on a payload already read (:func:`read_checkpoint`) from ``path`` (named in the
+    errors), so a caller that inspects the payload first does not read the file twice. Returns ``payload``."""
     for name, mod in (modules or {}).items():
         if name not in payload["modules"]:
             raise KeyError(f"{path}: no module {name!r} in checkpoint (found: {sorted(payload['modules'])})")

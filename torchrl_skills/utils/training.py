@@ -43,7 +43,7 @@ from tensordict import TensorDictBase
 
 from torchrl_skills import keys
 from torchrl_skills.utils import distributed
-from torchrl_skills.utils.checkpoint import (check_device, latest_checkpoint, load_checkpoint, read_checkpoint,
+from torchrl_skills.utils.checkpoint import (check_device, latest_checkpoint, apply_checkpoint, read_checkpoint,
                                             resume_checkpoint, save_checkpoint, set_rng_state)
 from torchrl_skills.utils.config import config_to_dict, save_config
 from torchrl_skills.utils.run import NullLogger, progress, seed_everything
@@ -860,5 +860,5 @@ def load_model_checkpoint(path: str | os.PathLike, kind: str, build_fn: Callable
     if payload.get("kind") != kind or "model_config" not in payload:
         raise ValueError(f"{ckpt} is not a {recipe or kind} checkpoint (kind={payload.get('kind')!r})")
     model = build_fn(payload["model_config"]).to(device)
-    load_checkpoint(ckpt, {"model": model}, restore_rng=False, map_location=device)
+    apply_checkpoint(payload, ckpt, {"model": model}, restore_rng=False)  # the file is read once
     return model, payload | {"path": str(ckpt)}
