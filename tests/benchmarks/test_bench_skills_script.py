@@ -78,3 +78,26 @@ def test_unpacked_q_gru_equals_the_packed_gru():
         assert (g_got[0][~mask] == 0).all()
         for a, b in zip(g_got[1:], g_want[1:]):
             torch.testing.assert_close(a, b)
+
+
+def test_cpu_training_gru_equals_nn_gru():
+    """The CPU training GRU of the skill networks (hand-written backward) keeps nn.GRU's outputs and gradients."""
+    from torch import nn
+
+    from torchrl_skills.modules.skill_networks import _run_gru
+
+    torch.manual_seed(0)
+    for layers, bias in ((1, True), (2, True), (2, False)):
+        gru = nn.GRU(5, 7, layers, batch_first=True, bias=bias).double()
+        x = torch.randn(3, 6, 5, dtype=torch.double, requires_grad=True)
+        h0 = torch.randn(layers, 3, 7, dtype=torch.double, requires_grad=True)
+        want, want_hn = gru(x, h0)
+        got, got_hn = _run_gru(gru, x, h0)
+        torch.testing.assert_close(got, want)
+        torch.testing.assert_close(got_hn, want_hn)
+        w, wh = torch.randn_like(want), torch.randn_like(want_hn)
+        params = [x, h0, *gru.parameters()]
+        g_want = torch.autograd.grad((want * w).sum() + (want_hn * wh).sum(), params)
+        g_got = torch.autograd.grad((got * w).sum() + (got_hn * wh).sum(), params)
+        for a, b in zip(g_got, g_want):
+            torch.testing.assert_close(a, b)

@@ -78,7 +78,7 @@ class _GRULayerFn(torch.autograd.Function):
         n = x.new_empty(T, N, H)
         out = x.new_empty(T, N, H)
         h = h0
-        w_hh_t = w_hh.t()
+        w_hh_t = w_hh.t().contiguous()  # BLAS with M = N rows is ~2x faster on a row-major [H, 3H] than on a transposed view
         for t in range(T):
             ght = torch.addmm(b_hh, h, w_hh_t, out=gh[t])
             rzt = torch.sigmoid(gi[t, :, : 2 * H] + ght[:, : 2 * H], out=rz[t])
