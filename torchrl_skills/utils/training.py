@@ -76,6 +76,14 @@ def sum_losses(out: TensorDictBase | Mapping[str, torch.Tensor]) -> torch.Tensor
     return sum(out[k] for k in names)
 
 
+def _add_metrics(sums: dict[str, float], loss: torch.Tensor, out) -> None:
+    """Add a batch's summed loss and the scalar entries of its loss output to ``sums`` (an epoch's running sums)."""
+    sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
+    for name, value in out.items():
+        if isinstance(name, str) and isinstance(value, torch.Tensor) and value.numel() == 1:
+            sums[name] = sums.get(name, 0.0) + float(value.detach())
+
+
 def log_metrics(logger, metrics: Mapping[str, Any], step: int, prefix: str = "") -> None:
     """Log every finite scalar of ``metrics`` as ``prefix + name``."""
     for name, value in metrics.items():
@@ -211,10 +219,7 @@ def fit(
             optimizer.step()
             count += 1
             step += 1
-            sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
-            for name, value in out.items():
-                if isinstance(name, str) and isinstance(value, torch.Tensor) and value.numel() == 1:
-                    sums[name] = sums.get(name, 0.0) + float(value.detach())
+            _add_metrics(sums, loss, out)
             bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
         if count == 0:
             raise ValueError(f"fit: batches({epoch}) yielded no batch; is the dataset empty?")
@@ -497,10 +502,7 @@ def validation_metrics(loss_module: torch.nn.Module, batches: Iterable[TensorDic
                 batch = batch.to(device)
             out = loss_module(batch)
             count += 1
-            sums["loss"] = sums.get("loss", 0.0) + float(sum_losses(out))
-            for name, value in out.items():
-                if isinstance(name, str) and isinstance(value, torch.Tensor) and value.numel() == 1:
-                    sums[name] = sums.get(name, 0.0) + float(value)
+            _add_metrics(sums, sum_losses(out), out)
     loss_module.train(was_training)
     if count == 0:
         raise ValueError("validation_metrics: the validation batches are empty")
