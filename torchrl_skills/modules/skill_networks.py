@@ -79,11 +79,15 @@ class _GRULayerFn(torch.autograd.Function):
         out = x.new_empty(T, N, H)
         h = h0
         w_hh_t = w_hh.t().contiguous()  # BLAS with M = N rows is ~2x faster on a row-major [H, 3H] than on a transposed view
-        for t in range(T):
-            ght = torch.addmm(b_hh, h, w_hh_t, out=gh[t])
-            rzt = torch.sigmoid(gi[t, :, : 2 * H] + ght[:, : 2 * H], out=rz[t])
-            nt = torch.tanh(torch.addcmul(gi[t, :, 2 * H:], rzt[:, :H], ght[:, 2 * H:]), out=n[t])
-            h = torch.addcmul(nt, rzt[:, H:], h - nt, out=out[t])
+        # per-step views made once (unbind), not sliced in the loop
+        steps = zip(gi[..., : 2 * H].unbind(0), gi[..., 2 * H:].unbind(0), gh.unbind(0), gh[..., : 2 * H].unbind(0),
+                    gh[..., 2 * H:].unbind(0), rz.unbind(0), rz[..., :H].unbind(0), rz[..., H:].unbind(0),
+                    n.unbind(0), out.unbind(0))
+        for gi_rz, gi_n, gh_t, gh_rz, gh_n, rz_t, r_t, z_t, n_t, out_t in steps:
+            torch.addmm(b_hh, h, w_hh_t, out=gh_t)
+            torch.sigmoid(gi_rz + gh_rz, out=rz_t)
+            torch.tanh(torch.addcmul(gi_n, r_t, gh_n), out=n_t)
+            h = torch.addcmul(n_t, z_t, h - n_t, out=out_t)
         ctx.save_for_backward(x, h0, w_ih, w_hh, out, gh, rz, n)
         return out.transpose(0, 1)
 
@@ -102,13 +106,16 @@ class _GRULayerFn(torch.autograd.Function):
         d_gi = x.new_empty(T, N, 3 * H)
         d_gh = x.new_empty(T, N, 3 * H)
         dh = torch.zeros_like(h0)
-        for t in range(T - 1, -1, -1):
-            dh = dh + d_out[t]
-            dpn = torch.mul(dh, a_n[t], out=d_gi[t, :, 2 * H:])
-            torch.mul(dpn, r[t], out=d_gh[t, :, 2 * H:])
-            torch.mul(dpn, a_r[t], out=d_gh[t, :, :H])
-            torch.mul(dh, a_z[t], out=d_gh[t, :, H: 2 * H])
-            dh = torch.addmm(dh * z[t], d_gh[t], w_hh)
+        steps = zip(d_out.unbind(0), a_n.unbind(0), a_r.unbind(0), a_z.unbind(0), r.unbind(0), z.unbind(0),
+                    d_gi[..., 2 * H:].unbind(0), d_gh.unbind(0), d_gh[..., :H].unbind(0),
+                    d_gh[..., H: 2 * H].unbind(0), d_gh[..., 2 * H:].unbind(0))
+        for d_out_t, a_n_t, a_r_t, a_z_t, r_t, z_t, d_gi_n, d_gh_t, d_gh_r, d_gh_z, d_gh_n in reversed(list(steps)):
+            dh = dh + d_out_t
+            dpn = torch.mul(dh, a_n_t, out=d_gi_n)
+            torch.mul(dpn, r_t, out=d_gh_n)
+            torch.mul(dpn, a_r_t, out=d_gh_r)
+            torch.mul(dh, a_z_t, out=d_gh_z)
+            dh = torch.addmm(dh * z_t, d_gh_t, w_hh)
         d_gi[..., : 2 * H] = d_gh[..., : 2 * H]
         d_gi2, d_gh2 = d_gi.view(T * N, 3 * H), d_gh.view(T * N, 3 * H)
         dx = (d_gi2 @ w_ih).view(T, N, D).transpose(0, 1) if ctx.needs_input_grad[0] else None
@@ -117,7 +124,7 @@ class _GRULayerFn(torch.autograd.Function):
         return dx, dh, dw_ih, dw_hh, d_gi2.sum(0), d_gh2.sum(0)
 
 
-def _gru_layer(x, h0, w_ih, w_hh, b_ih, b_hh, reverse_index=None):
+def _gru_layer(x, h0, w_ih, w_hh, b_ih, b_hh):
     """One GRU layer (``nn.GRU``'s maths) over ``x [N, T, D]`` from ``h0 [N, H]`` → ``[N, T, H]``.
 
     On a CPU with gradients it runs :class:`_GRULayerFn`; otherwise one ``aten::gru`` call (cuDNN on a GPU).
