@@ -178,12 +178,63 @@ def output_device(device) -> torch.device | None:
 
 
 def action_array(action: torch.Tensor) -> np.ndarray:
-    """The numpy view of an action tensor (detached and moved to the CPU only when it needs it)."""
+    """The numpy view of an action tensor (detached and moved to the CPU only when it needs it).
+
+    One ``.numpy()`` call in the common case (a CPU tensor without grad): each further torch call between two
+    physics steps slows the physics step itself (``benchmarks/bench_metaworld_env.py``). ``.numpy()`` refuses a
+    tensor that requires grad (RuntimeError) or lives on another device (TypeError); those are detached / moved,
+    and anything else (e.g. an unsupported dtype) raises as ``.numpy()`` does.
+    """
+    try:
+        return action.numpy()
+    except (RuntimeError, TypeError):
+        pass
     if action.requires_grad:
         action = action.detach()
     if action.device.type != "cpu":
         action = action.cpu()
     return action.numpy()
+
+
+_TD_ATTRS = ("_device", "_tensordict", "_batch_size", "_td_dim_names")
+
+
+def _probe_unchecked_td() -> bool:
+    """Whether ``TensorDict._new_unsafe`` (eager, flat source, no names / lock / shared flags) sets exactly the four
+    attributes :func:`_unchecked_td` writes, with the same values: then the two build the same TensorDict."""
+    try:
+        value = torch.zeros(1)
+        ref = TensorDict._new_unsafe({"a": value}, batch_size=EMPTY_SIZE, device=torch.device("cpu"))
+        d = ref.__dict__
+        return (
+            type(ref) is TensorDict
+            and tuple(sorted(d)) == tuple(sorted(_TD_ATTRS))
+            and type(d["_tensordict"]) is dict
+            and d["_tensordict"] == {"a": value}
+            and d["_batch_size"] is EMPTY_SIZE
+            and d["_device"] == torch.device("cpu")
+            and d["_td_dim_names"] is None
+        )
+    except Exception:  # noqa: BLE001 - any other tensordict layout: use _new_unsafe
+        return False
+
+
+#: True when :func:`_unchecked_td` writes the TensorDict's attributes itself (this tensordict version's layout);
+#: False: it calls ``TensorDict._new_unsafe``.
+UNCHECKED_TD_DIRECT = _probe_unchecked_td()
+_new_object = object.__new__
+
+
+def _unchecked_td(data: dict, device) -> TensorDict:
+    """``TensorDict._new_unsafe(data, batch_size=(), device=device)`` for a flat dict of validated values that
+    this TensorDict then owns: the same four attributes, set without its per-call checks (``is_compiling``,
+    MPS, the nested-dict scan; about 3 us a step for two TensorDicts, and less torch code between two physics
+    steps)."""
+    if not UNCHECKED_TD_DIRECT:
+        return TensorDict._new_unsafe(data, batch_size=EMPTY_SIZE, device=device)
+    td = _new_object(TensorDict)
+    td.__dict__.update(_device=device, _tensordict=data, _batch_size=EMPTY_SIZE, _td_dim_names=None)
+    return td
 
 
 def step_output(observation: dict, root: dict, others, device) -> TensorDictBase:
@@ -204,14 +255,14 @@ def step_output(observation: dict, root: dict, others, device) -> TensorDictBase
         >>> td["observation", "state"].shape, td.device
         (torch.Size([3]), device(type='cpu'))
     """
-    cpu = output_device(device)
-    sub = TensorDict._new_unsafe(observation, batch_size=EMPTY_SIZE, device=cpu)
+    cpu = device if type(device) is torch.device and device.type == "cpu" else output_device(device)
+    sub = _unchecked_td(dict(observation), cpu)
     if keys.OBSERVATION in root:  # a placeholder: keeps its place in the key order
         data = dict(root)
         data[keys.OBSERVATION] = sub
     else:
         data = {keys.OBSERVATION: sub, **root}
-    out = TensorDict._new_unsafe(data, batch_size=EMPTY_SIZE, device=cpu)
+    out = _unchecked_td(data, cpu)
     for key, value in others:
         out.set(key, value)
     if cpu is None and device is not None:
