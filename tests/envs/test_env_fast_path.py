@@ -260,3 +260,62 @@ def test_metaworld_check_env_specs():
         env.rollout(3)
     finally:
         env.close()
+
+
+def test_unchecked_tensordict_is_what_new_unsafe_builds():
+    from tensordict import NonTensorData, TensorDict
+
+    from torchrl_skills.envs._common import UNCHECKED_TD_DIRECT, _unchecked_td, step_output
+
+    # this tensordict version's layout is the one the direct path writes (else it falls back to _new_unsafe)
+    assert UNCHECKED_TD_DIRECT
+    cpu = torch.device("cpu")
+    data = {"a": torch.zeros(3), "b": NonTensorData("text", batch_size=[])}
+    ours, ref = _unchecked_td(dict(data), cpu), TensorDict._new_unsafe(dict(data), batch_size=torch.Size([]), device=cpu)
+    assert type(ours) is TensorDict and ours.__dict__.keys() == ref.__dict__.keys()
+    assert list(ours.keys()) == list(ref.keys()) and ours.batch_size == ref.batch_size and ours.device == ref.device
+    assert all(ours._tensordict[k] is ref._tensordict[k] for k in data)
+    ours.set("c", torch.ones(2))  # an ordinary, writable TensorDict
+    ours.lock_()
+    with pytest.raises(RuntimeError):
+        ours.set("d", torch.ones(1))
+    out = step_output({"state": torch.zeros(2)}, {"success": torch.zeros(1, dtype=torch.bool)}, [], "cpu")
+    assert out.device == cpu and out["observation"].device == cpu and out["observation", "state"].shape == (2,)
+
+
+def test_action_array_detaches_and_raises_as_numpy_does():
+    from torchrl_skills.envs._common import action_array
+
+    t = torch.arange(4, dtype=torch.float32)
+    assert np.shares_memory(action_array(t), t.numpy())
+    g = t.clone().requires_grad_(True)
+    np.testing.assert_array_equal(action_array(g), t.numpy())
+    with pytest.raises(TypeError):
+        action_array(torch.zeros(2, dtype=torch.bfloat16))
+
+
+@pytest.mark.parametrize("suite", ["metaworld", "robosuite"])
+def test_evaluation_step_mdp_equals_torchrl(suite):
+    """The evaluation loop's lean step_mdp gives what env._step_mdp gives: same keys in the same order, same values,
+    for a few steps (the instruction shared with the step's output instead of cloned)."""
+    from torchrl_skills.evaluation.rollout import _lean_step_mdp
+
+    if suite == "metaworld":
+        env = MetaWorldEnv("pick-place-v3", cameras=(), seed=0, task_id=1)
+    else:
+        env = RobosuiteEnv("Lift", cameras=(), seed=0)
+    try:
+        lean = _lean_step_mdp(env)
+        td = env.reset()
+        for action in _actions(3, env.action_spec.shape[-1]):
+            td.set(keys.ACTION, action)
+            td = env.step(td)
+            ours, ref = lean(td), env._step_mdp(td)
+            assert list(ours.keys(True, True)) == list(ref.keys(True, True))
+            assert list(ours["observation"].keys()) == list(ref["observation"].keys())
+            assert (ours == ref).all()
+            assert ours[keys.LANGUAGE] == ref[keys.LANGUAGE] == env.language_instruction
+            assert ours["observation"] is not td["observation"]  # a new sub-tensordict, as torchrl's
+            td = ours
+    finally:
+        env.close()

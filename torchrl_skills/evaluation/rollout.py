@@ -180,21 +180,68 @@ def _place(tree: dict, src: TensorDictBase, dst: TensorDictBase) -> TensorDictBa
 
 def _lean_step_mdp(env):
     """``env._step_mdp`` (torchrl's key-aware ``step_mdp``: the same keys move from ``"next"`` to the root) without its
-    per-step clone of non-tensor entries; falls back to it for lazy stacks or ``keep_other=False``."""
-    from tensordict import LazyStackedTensorDict
+    per-step clones; falls back to it for lazy stacks or ``keep_other=False``.
+
+    For a plain unbatched root ``TensorDict`` whose excluded entries are all leaves, torchrl's
+    ``_StepMDP._exclude`` (keep the root entries that are not excluded, tensor collections shallow-copied, in their
+    order) is done here with two of its copies skipped, the result the same once :func:`_place` has run: a root
+    entry that ``keys_from_next`` replaces wholesale (the instruction ``NonTensorData``) takes the ``"next"`` value
+    in its place at once instead of a clone, and a flat sub-``TensorDict`` (``"observation"``) is copied as
+    ``copy()`` would (same leaves, batch size and device, no names) without the generic clone. Non-tensor leaves of
+    ``"next"`` are shared, not cloned (:func:`_place`)."""
+    from tensordict import LazyStackedTensorDict, TensorDict
+    from tensordict.base import is_tensor_collection
+
+    from torchrl_skills.envs._common import _unchecked_td
 
     mdp = env._step_mdp
     if not getattr(mdp, "keep_other", False) or not hasattr(mdp, "keys_from_next"):
         return mdp
+    exclude, from_next = mdp.exclude_from_root, mdp.keys_from_next
+    leaves_only = all(sub is None for sub in exclude.values())
+    replaced = {key for key, sub in from_next.items() if sub is None}
+
+    def lean_exclude(td, nxt):
+        if not leaves_only or type(td) is not TensorDict or td._td_dim_names is not None or td.batch_size:
+            return mdp._exclude(exclude, td, out=None)
+        nxt_entries = nxt._tensordict if type(nxt) is TensorDict else {}
+        out = {}
+        for key, value in td._tensordict.items():
+            if key in exclude:
+                continue
+            if is_tensor_collection(value):
+                if key in replaced and key in nxt_entries:
+                    value = nxt_entries[key]  # _place sets this very value here
+                elif (
+                    type(value) is TensorDict
+                    and value._td_dim_names is None
+                    and not value.batch_size
+                    and not any(is_tensor_collection(v) for v in value._tensordict.values())
+                ):  # what value.copy() builds: the same leaves in a new TensorDict
+                    value = _unchecked_td(dict(value._tensordict), value._device)
+                else:
+                    value = value.copy()
+            out[key] = value
+        return _unchecked_td(out, td._device) if out else None
 
     def step(td):
         nxt = td._get_str("next", None)
         if isinstance(td, LazyStackedTensorDict) or isinstance(nxt, LazyStackedTensorDict):
             return mdp(td)
-        out = mdp._exclude(mdp.exclude_from_root, td, out=None)
-        return _place(mdp.keys_from_next, nxt, out if out is not None else td.empty())
+        out = lean_exclude(td, nxt)
+        return _place(from_next, nxt, out if out is not None else td.empty())
 
     return step
+
+
+def _any_true(flag: torch.Tensor) -> bool:
+    """``bool(flag.any())``, read through numpy for a CPU tensor: the env's step already ran that torch code
+    (``.numpy()`` of the action), while a reduction kernel between two physics steps costs the next step about
+    5 % of MetaWorld's 0.75 ms (``benchmarks/bench_metaworld_env.py``)."""
+    try:
+        return bool(flag.numpy().any())
+    except (RuntimeError, TypeError):
+        return bool(flag.any())
 
 
 def _step_loop(env, policy, max_steps: int, td: TensorDictBase | None = None, keep: Sequence | None = None) -> TensorDictBase:
@@ -223,9 +270,9 @@ def _step_loop(env, policy, max_steps: int, td: TensorDictBase | None = None, ke
             break
         done = nxt.get(keys.DONE, None)
         if done is not None:  # torchrl sets done = terminated | truncated
-            if bool(done.any()):
+            if _any_true(done):
                 break
-        elif any(bool(v.any()) for k in (keys.TERMINATED, keys.TRUNCATED) if (v := nxt.get(k, None)) is not None):
+        elif any(_any_true(v) for k in (keys.TERMINATED, keys.TRUNCATED) if (v := nxt.get(k, None)) is not None):
             break
         td = nxt
     if keep is None:
