@@ -4,10 +4,14 @@ Run: ``OMP_NUM_THREADS=1 MUJOCO_GL=egl python benchmarks/bench_metaworld_env.py 
 
 Prints one line per figure, with the load average. Raw and wrapped step rates are measured interleaved, in
 >= 5 rounds, in one process (the machine is shared, so only ratios measured side by side are meaningful):
-both sides replay the same actions from the same task variation and start state, no reset is timed, and
-the overhead is the median over rounds of ``raw rate / our rate - 1``. The wrapper is driven four ways:
-``rollout`` (no early stop / the default ``break_when_any_done=True``), a hand loop of ``env.step`` +
-``step_mdp`` and one of ``env.step_and_maybe_reset``.
+both sides replay the same actions (built before the timed loops: numpy rows for MetaWorld, tensors for ours)
+from the same task variation and start state, no reset is timed, and the overhead is the median over rounds
+of ``raw rate / our rate - 1``. Rounds are timed with this thread's CPU time by default (``--clock cpu``:
+the process is single-threaded, and time spent preempted by other jobs is left out); ``--clock wall`` uses
+``time.perf_counter``. Many short rounds (``--steps 250 --rounds 25``) are steadier than a few long ones.
+The wrapper is driven six ways: our ``_step`` alone, the evaluation loop (``rollout_episodes``), ``rollout``
+(no early stop / the default ``break_when_any_done=True``), a hand loop of ``env.step`` + ``step_mdp`` and
+one of ``env.step_and_maybe_reset``.
 """
 from __future__ import annotations
 
@@ -29,11 +33,16 @@ def _load() -> str:
     return "load avg %.2f %.2f %.2f" % os.getloadavg()
 
 
-def _raw_steps(raw, actions: np.ndarray, touch: torch.Tensor | None = None) -> tuple[float, np.ndarray]:
+#: the round timer (set in main from --clock): this thread's CPU time, or wall-clock time
+_clock = time.thread_time
+
+
+def _raw_steps(raw, actions: list, touch: torch.Tensor | None = None, clock=None) -> tuple[float, np.ndarray]:
     """Steps/s of MetaWorld's own step; with ``touch``, each step also indexes that torch tensor (one small torch op,
     its result unused): the control that shows what any torch code between two physics steps costs the physics."""
+    clock = clock or _clock
     raw.reset()
-    t = time.perf_counter()
+    t = clock()
     if touch is None:
         for a in actions:
             obs, *_ = raw.step(a)
@@ -41,7 +50,7 @@ def _raw_steps(raw, actions: np.ndarray, touch: torch.Tensor | None = None) -> t
         for i, a in enumerate(actions):
             touch[i]
             obs, *_ = raw.step(a)
-    return len(actions) / (time.perf_counter() - t), obs
+    return len(actions) / (clock() - t), obs
 
 
 def _policy(actions: torch.Tensor):
@@ -49,10 +58,12 @@ def _policy(actions: torch.Tensor):
     return lambda td: td.set("action", next(it))
 
 
-def _env_steps(env, actions: torch.Tensor, loop: str) -> tuple[float, np.ndarray]:
-    """Steps/s of one way of driving the wrapper over ``actions`` from a reset (the reset is not timed)."""
+def _env_steps(env, actions: list, loop: str, clock=None) -> tuple[float, np.ndarray]:
+    """Steps/s of one way of driving the wrapper over ``actions`` (action tensors) from a reset (the reset is not
+    timed), timed with ``clock`` (default: the ``--clock`` timer)."""
+    clock = clock or _clock
     td = env.reset()
-    t = time.perf_counter()
+    t = clock()
     if loop in ("rollout", "rollout_break"):
         env.rollout(len(actions), _policy(actions), auto_reset=False, tensordict=td, break_when_any_done=loop == "rollout_break")
     elif loop == "step+step_mdp":
@@ -75,7 +86,43 @@ def _env_steps(env, actions: torch.Tensor, loop: str) -> tuple[float, np.ndarray
             env._step(td)
     else:
         raise ValueError(f"unknown loop {loop!r}; loops: {LOOPS}")
-    return len(actions) / (time.perf_counter() - t), env.raw_obs
+    return len(actions) / (clock() - t), env.raw_obs
+
+
+def _timed_step(sim, acc: list):
+    """Shadow ``sim.step`` (on this instance) with a wrapper adding its wall time to ``acc[0]``; returns an undo."""
+    step, pc = sim.step, time.perf_counter
+
+    def timed(action):
+        t = pc()
+        out = step(action)
+        acc[0] += pc() - t
+        return out
+
+    sim.step = timed
+    return lambda: sim.__dict__.pop("step", None)
+
+
+def _where_time_goes(raw, env, raw_actions: list, env_actions: list, rounds: int) -> dict:
+    """Per step, wall time inside MetaWorld's ``step`` and outside it (us), for raw MetaWorld, our ``_step`` alone
+    and the evaluation loop, interleaved over ``rounds`` (medians). The same timing wrapper on every side."""
+    out = {name: [] for name in ("raw", "inner _step", "evaluation loop")}
+    for _ in range(rounds):
+        for name in out:
+            sim = raw if name == "raw" else env.base_env
+            acc = [0.0]
+            undo = _timed_step(sim, acc)
+            try:  # the steps' wall time (the untimed reset before them left out)
+                if name == "raw":
+                    rate = _raw_steps(raw, raw_actions, clock=time.perf_counter)[0]
+                else:
+                    rate = _env_steps(env, env_actions, name, clock=time.perf_counter)[0]
+            finally:
+                undo()
+            n = len(raw_actions)
+            wall = n / rate
+            out[name].append((1e6 * acc[0] / n, 1e6 * (wall - acc[0]) / n))
+    return {k: (statistics.median(v[0] for v in vals), statistics.median(v[1] for v in vals)) for k, vals in out.items()}
 
 
 def _policy_check(episodes: int) -> None:
@@ -127,12 +174,16 @@ def main() -> None:
         "goal hidden in the output; the policy reads env.raw_obs) and print successes",
     )
     parser.add_argument("--state-only", action="store_true", help="only the state-only step rates")
+    parser.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                        help="round timer: this thread's CPU time (default) or wall-clock time")
     args = parser.parse_args()
     if args.rounds < 5:
         parser.error(f"--rounds must be >= 5 (a median of fewer interleaved rounds is noise), got {args.rounds}")
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
     torch.set_num_threads(1)
+    global _clock
+    _clock = time.thread_time if args.clock == "cpu" else time.perf_counter
     if args.policy_check:
         _policy_check(args.policy_check)
         return
@@ -144,6 +195,8 @@ def main() -> None:
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(args.steps, 4)).astype(np.float32)
     actions_t = torch.from_numpy(actions)
+    # the per-step action objects, built before any timed loop: numpy rows for MetaWorld, tensors for the wrapper
+    raw_actions, env_actions = list(actions), list(actions_t.unbind(0))
 
     # ---------------------------------------------------------------- step rate, state only
     # the same variation, start state and actions on both sides: identical physics (contacts cost time).
@@ -158,15 +211,16 @@ def main() -> None:
     rates = {name: [] for name in ("raw", "raw + torch op", *LOOPS)}
     same = True
     for _ in range(args.rounds):
-        rate, end_raw = _raw_steps(raw, actions)
+        rate, end_raw = _raw_steps(raw, raw_actions)
         rates["raw"].append(rate)
-        rates["raw + torch op"].append(_raw_steps(raw, actions, touch=actions_t)[0])
+        rates["raw + torch op"].append(_raw_steps(raw, raw_actions, touch=actions_t)[0])
         for loop in LOOPS:
-            rate, end = _env_steps(env, actions_t, loop)
+            rate, end = _env_steps(env, env_actions, loop)
             rates[loop].append(rate)
             same &= bool(np.allclose(end[:36], end_raw[:36], atol=1e-9))
     r = statistics.median(rates["raw"])
-    print(f"[state only] {args.rounds} rounds x {args.steps} steps, same final state as raw: {same}; {_load()}")
+    print(f"[state only] {args.rounds} rounds x {args.steps} steps ({args.clock} clock), same final state as raw: "
+          f"{same}; {_load()}")
     print(f"[state only] raw metaworld step(): {r:8.1f} steps/s  ({1e3 / r:.3f} ms/step)")
     for loop in ("raw + torch op", *LOOPS):
         e = statistics.median(rates[loop])
@@ -175,6 +229,13 @@ def main() -> None:
     print("[state only] 'raw + torch op' is MetaWorld's own step with one torch tensor indexing (~1 us, result unused) "
           "before each step: what any torch code between two physics steps costs the physics here (the floor of a "
           "torch-based wrapper); 'evaluation loop' is what rollout_episodes runs")
+    # where the extra time goes: inside MetaWorld's step (the physics slowed by the code run between two steps)
+    # or outside it (our + torchrl's code, run with cold caches), against the stubbed floor printed next
+    split = _where_time_goes(raw, env, raw_actions, env_actions, args.rounds)
+    raw_in = split["raw"][0]
+    for name, (inside, outside) in split.items():
+        print(f"[where the time goes] {name:16s}: inside MetaWorld's step {inside:6.1f} us/step "
+              f"({inside - raw_in:+6.1f} vs raw), outside it {outside:6.1f} us/step (wall clock)")
     # the same loops with MetaWorld's step replaced by a stub returning a fixed step output: the wrapper's and
     # torchrl's own time per step (warm caches: a floor, far less noisy than a difference of two rates)
     fixed = env.base_env.step(actions[0])
@@ -182,7 +243,7 @@ def main() -> None:
     stub = {loop: [] for loop in LOOPS}
     for _ in range(args.rounds):
         for loop in LOOPS:
-            stub[loop].append(1e6 / _env_steps(env, actions_t, loop)[0])
+            stub[loop].append(1e6 / _env_steps(env, env_actions, loop)[0])
     print(f"[physics stubbed] us per step: " + ", ".join(f"{k} {statistics.median(v):.0f}" for k, v in stub.items())
           + f"; raw step {1e6 / r:.0f} us; {_load()}")
     env.close()
@@ -235,7 +296,8 @@ def main() -> None:
     # ---------------------------------------------------------------- full step with one 64x64 camera
     env = MetaWorldEnv(args.task, cameras=("corner",), horizon=args.steps + 1, seed=0)
     n = min(300, args.steps)  # at most 300 frames (the actions drawn above: --steps of them)
-    rate, _ = _env_steps(env, actions_t[:n], "step_and_maybe_reset")
+    # wall clock: rendering may run in other threads (a software GL's workers)
+    rate, _ = _env_steps(env, env_actions[:n], "step_and_maybe_reset", clock=time.perf_counter)
     print(f"[pixels] MetaWorldEnv step with corner 64x64 (fast): {rate:.1f} steps/s ({1e3 / rate:.1f} ms/step); {_load()}")
     env.close()
 
