@@ -12,7 +12,10 @@ alike, and reports medians over the rounds:
 3. step time with 2 x 84^2 cameras, render_quality ``"default"`` vs ``"fast"`` (and the mean frame difference).
 
 The load average (``os.getloadavg``) is printed with the figures: on a shared machine only ratios measured
-side by side mean something.
+side by side mean something. The state-only rounds are timed with this thread's CPU time by default
+(``--clock cpu``: single-threaded, time spent preempted by other jobs left out; ``--clock wall``:
+``time.perf_counter``); the camera figures always use wall-clock time (rendering may run in other threads).
+Many short rounds (``--steps 100 --rounds 20``) are steadier than a few long ones.
 
 Usage::
 
@@ -67,12 +70,19 @@ def _raw_reset(env):
     return env.reset()
 
 
-def time_raw(env, actions: np.ndarray) -> tuple[float, np.ndarray]:
+def time_raw(env, actions, clock=time.perf_counter, touch: torch.Tensor | None = None) -> tuple[float, np.ndarray]:
+    """Steps/s of robosuite's own step; with ``touch``, each step also indexes that torch tensor (one ~1 us torch op,
+    result unused): the control that shows what any torch code between two physics steps costs the physics."""
     _raw_reset(env)
-    t0 = time.perf_counter()
-    for a in actions:
-        obs, *_ = env.step(a)
-    return len(actions) / (time.perf_counter() - t0), np.asarray(obs["robot0_eef_pos"])
+    t0 = clock()
+    if touch is None:
+        for a in actions:
+            obs, *_ = env.step(a)
+    else:
+        for i, a in enumerate(actions):
+            touch[i]
+            obs, *_ = env.step(a)
+    return len(actions) / (clock() - t0), np.asarray(obs["robot0_eef_pos"])
 
 
 def _policy(actions: torch.Tensor):
@@ -84,12 +94,13 @@ def _policy(actions: torch.Tensor):
     return policy
 
 
-def time_ours(env, actions: torch.Tensor, loop: str = "rollout") -> tuple[float, np.ndarray]:
-    """Steps/s of one loop over ``actions`` from a seeded reset (the reset is not timed)."""
+def time_ours(env, actions, loop: str = "rollout", clock=time.perf_counter) -> tuple[float, np.ndarray]:
+    """Steps/s of one loop over ``actions`` (a tensor or a list of action tensors) from a seeded reset (the reset is
+    not timed)."""
     env.set_seed(SEED)
     td = env.reset()
     n = len(actions)
-    t0 = time.perf_counter()
+    t0 = clock()
     if loop in ("rollout", "rollout_break"):
         env.rollout(n, _policy(actions), auto_reset=False, tensordict=td, break_when_any_done=loop == "rollout_break")
     elif loop == "step+step_mdp":
@@ -106,28 +117,35 @@ def time_ours(env, actions: torch.Tensor, loop: str = "rollout") -> tuple[float,
         _step_loop(env, _policy(actions), n, td=td, keep=[("next", "done"), ("next", "reward"), ("next", "success")])
     else:
         raise ValueError(f"unknown loop {loop!r}; loops: {LOOPS}")
-    return n / (time.perf_counter() - t0), np.asarray(env.raw_obs["robot0_eef_pos"])
+    return n / (clock() - t0), np.asarray(env.raw_obs["robot0_eef_pos"])
 
 
-def step_rates(task, cameras, size, steps, rounds, loops=LOOPS):
+def step_rates(task, cameras, size, steps, rounds, loops=LOOPS, clock=time.perf_counter, control=False):
     actions_t = torch.from_numpy(np.random.default_rng(SEED).uniform(-1, 1, size=(steps, 7)).astype(np.float32))
-    actions = actions_t.numpy().astype(np.float64)  # the float64 values our env hands robosuite
+    # the per-step action objects, built before any timed loop: float64 rows (the values our env hands robosuite)
+    # for the raw env, float32 tensors for ours
+    actions = list(actions_t.numpy().astype(np.float64))
+    touch, actions_t = actions_t, list(actions_t.unbind(0))
     raw = raw_env(task, cameras, size, fast=True)
     ours = RobosuiteEnv(task, cameras=cameras, image_size=size, horizon=10 * steps, seed=SEED)
-    rates = {name: [] for name in ("raw", *loops)}
+    controls = ("raw + torch op",) if control else ()
+    rates = {name: [] for name in ("raw", *controls, *loops)}
     same_physics = True
     for _ in range(rounds):
-        rate, end_raw = time_raw(raw, actions)
+        rate, end_raw = time_raw(raw, actions, clock)
         rates["raw"].append(rate)
+        if control:
+            rates["raw + torch op"].append(time_raw(raw, actions, clock, touch=touch)[0])
         for loop in loops:
-            rate, end = time_ours(ours, actions_t, loop)
+            rate, end = time_ours(ours, actions_t, loop, clock)
             rates[loop].append(rate)
             same_physics &= bool(np.allclose(end, end_raw, atol=1e-9))
     raw.close()
     ours.close()
-    out = {"steps_per_round": steps, "rounds": rounds, "same_final_state_as_raw": same_physics}
+    out = {"steps_per_round": steps, "rounds": rounds, "same_final_state_as_raw": same_physics,
+           "clock": "cpu" if clock is time.thread_time else "wall"}
     out["raw_steps_per_s"] = statistics.median(rates["raw"])
-    for loop in loops:
+    for loop in (*controls, *loops):
         # per-round ratio (raw and ours measured back to back), then the median over rounds
         ratios = [r / o - 1 for r, o in zip(rates["raw"], rates[loop])]
         out[loop] = {"steps_per_s": statistics.median(rates[loop]), "overhead_pct": 100 * statistics.median(ratios)}
@@ -198,12 +216,15 @@ def main(argv=None):
     parser.add_argument("--resets", type=int, default=3)
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     parser.add_argument("--state-only", action="store_true", help="only the state-only step rates")
+    parser.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                        help="state-only round timer: this thread's CPU time (default) or wall-clock time")
     args = parser.parse_args(argv)
     if args.rounds < 5:
         parser.error(f"--rounds must be >= 5 (a median of fewer interleaved rounds is noise), got {args.rounds}")
     torch.set_num_threads(1)
     results = {
-        "state_only": step_rates(args.task, (), 84, args.steps, args.rounds),
+        "state_only": step_rates(args.task, (), 84, args.steps, args.rounds,
+                                 clock=time.thread_time if args.clock == "cpu" else time.perf_counter, control=True),
         "state_only_physics_stubbed_us_per_step": stubbed_cost_us(args.task, 1000, args.rounds),
     }
     if not args.state_only:
@@ -216,6 +237,13 @@ def main(argv=None):
     results["loadavg_1_5_15_at_end"] = os.getloadavg()
     text = json.dumps(results, indent=2)
     print(text)
+    so = results["state_only"]
+    print(f"[state only] {so['rounds']} rounds x {so['steps_per_round']} steps ({so['clock']} clock), same final state "
+          f"as raw: {so['same_final_state_as_raw']}; raw robosuite {1e3 / so['raw_steps_per_s']:.3f} ms/step; "
+          "load avg %.2f %.2f %.2f" % tuple(so["loadavg_1_5_15"]))
+    for name, fig in so.items():
+        if isinstance(fig, dict):
+            print(f"[state only] {name:22s}: {fig['steps_per_s']:8.1f} steps/s  overhead {fig['overhead_pct']:5.1f}%")
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
