@@ -24,6 +24,7 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from torchrl_skills.modules.heads import GMMGripperHead, make_mlp
 
@@ -273,7 +274,12 @@ class VariationalNetwork(nn.Module):
         else:
             mf = mask.reshape(N, T).bool()
         lengths = self.lengths_from_mask(mf)
-        h = _masked_bigru(self.gru, xf, mf, lengths)
+        if xf.device.type == "cpu":
+            h = _masked_bigru(self.gru, xf, mf, lengths)
+        else:  # cuDNN runs packed sequences natively, both directions in one call
+            packed = pack_padded_sequence(xf, lengths.clamp_min(1).cpu(), batch_first=True, enforce_sorted=False)
+            out, _ = self.gru(packed)
+            h, _ = pad_packed_sequence(out, batch_first=True, total_length=T)
         K, Z, n, R = self.num_skills, self.param_dim, self.n_param_sets, self._raw_per_skill
         logits = self.logits_head(h)
         raw = self.param_head(h).unflatten(-1, (K, R))  # [N, T, K, R]: loc (and raw scale)
