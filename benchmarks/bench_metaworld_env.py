@@ -90,8 +90,9 @@ def _env_steps(env, actions: list, loop: str, clock=None) -> tuple[float, np.nda
 
 
 def _timed_step(sim, acc: list):
-    """Shadow ``sim.step`` (on this instance) with a wrapper adding its wall time to ``acc[0]``; returns an undo."""
-    step, pc = sim.step, time.perf_counter
+    """Shadow ``sim.step`` (on this instance) with a wrapper adding its time (``--clock``) to ``acc[0]``; returns an
+    undo."""
+    step, pc = sim.step, _clock
 
     def timed(action):
         t = pc()
@@ -104,25 +105,56 @@ def _timed_step(sim, acc: list):
 
 
 def _where_time_goes(raw, env, raw_actions: list, env_actions: list, rounds: int) -> dict:
-    """Per step, wall time inside MetaWorld's ``step`` and outside it (us), for raw MetaWorld, our ``_step`` alone
-    and the evaluation loop, interleaved over ``rounds`` (medians). The same timing wrapper on every side."""
+    """Per step, time (``--clock``) inside MetaWorld's ``step`` and outside it (us), for raw MetaWorld, our ``_step``
+    alone and the evaluation loop, interleaved over ``rounds`` (medians). The same timing wrapper on every side."""
     out = {name: [] for name in ("raw", "inner _step", "evaluation loop")}
     for _ in range(rounds):
         for name in out:
             sim = raw if name == "raw" else env.base_env
             acc = [0.0]
             undo = _timed_step(sim, acc)
-            try:  # the steps' wall time (the untimed reset before them left out)
+            try:  # the steps' time (the untimed reset before them left out)
                 if name == "raw":
-                    rate = _raw_steps(raw, raw_actions, clock=time.perf_counter)[0]
+                    rate = _raw_steps(raw, raw_actions)[0]
                 else:
-                    rate = _env_steps(env, env_actions, name, clock=time.perf_counter)[0]
+                    rate = _env_steps(env, env_actions, name)[0]
             finally:
                 undo()
             n = len(raw_actions)
             wall = n / rate
             out[name].append((1e6 * acc[0] / n, 1e6 * (wall - acc[0]) / n))
     return {k: (statistics.median(v[0] for v in vals), statistics.median(v[1] for v in vals)) for k, vals in out.items()}
+
+
+#: the floors: our ``_step`` built up piece by piece on MetaWorld's step (names as printed)
+FLOORS = ("action via .numpy()", "+ obs as numpy", "+ output tensors", "+ TensorDicts (= _step)")
+
+
+def _floor_steps(env, actions: list, upto: int) -> float:
+    """Steps/s of our ``_step`` cut after piece ``upto`` of :data:`FLOORS`: 0 reads the action tensor through
+    ``.numpy()`` and clips it (what any numpy simulator fed by torch does), 1 adds the goal fill and the float32
+    state / object-state arrays, 2 the seven output tensors (``torch.from_numpy``), 3 the two TensorDicts (our
+    ``_step`` itself, by its own code)."""
+    from torchrl_skills import keys
+    from torchrl_skills.envs._common import action_array, flag, float_scalar
+
+    sim = env.base_env
+    td = env.reset()
+    t = _clock()
+    for a in actions:
+        td.set("action", a)
+        if upto == 3:
+            env._step(td)
+            continue
+        action = np.minimum(np.maximum(action_array(td.get(keys.ACTION)), -1.0), 1.0)
+        obs, reward, _, _, info = sim.step(action)
+        if upto >= 1:
+            state, obj = env._split_obs(env._fill_goal(obs))
+        if upto >= 2:
+            success = bool(info["success"])
+            (torch.from_numpy(state), torch.from_numpy(obj), flag(success), float_scalar(reward), flag(success),
+             flag(False), flag(success))
+    return len(actions) / (_clock() - t)
 
 
 def _policy_check(episodes: int) -> None:
@@ -174,6 +206,9 @@ def main() -> None:
         "goal hidden in the output; the policy reads env.raw_obs) and print successes",
     )
     parser.add_argument("--state-only", action="store_true", help="only the state-only step rates")
+    parser.add_argument("--floors", action="store_true",
+                        help="also time our _step built up piece by piece (action via .numpy(), numpy obs, output "
+                        "tensors, TensorDicts) against raw MetaWorld, interleaved")
     parser.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
                         help="round timer: this thread's CPU time (default) or wall-clock time")
     args = parser.parse_args()
@@ -229,13 +264,22 @@ def main() -> None:
     print("[state only] 'raw + torch op' is MetaWorld's own step with one torch tensor indexing (~1 us, result unused) "
           "before each step: what any torch code between two physics steps costs the physics here (the floor of a "
           "torch-based wrapper); 'evaluation loop' is what rollout_episodes runs")
+    if args.floors:
+        floors = {name: [] for name in ("raw", *FLOORS)}
+        for _ in range(args.rounds):
+            floors["raw"].append(_raw_steps(raw, raw_actions)[0])
+            for i, name in enumerate(FLOORS):
+                floors[name].append(_floor_steps(env, env_actions, i))
+        for name in FLOORS:
+            overhead = statistics.median(100 * (a / b - 1) for a, b in zip(floors["raw"], floors[name]))
+            print(f"[floors] {name:24s}: overhead {overhead:5.1f}% over raw (interleaved, {args.clock} clock)")
     # where the extra time goes: inside MetaWorld's step (the physics slowed by the code run between two steps)
     # or outside it (our + torchrl's code, run with cold caches), against the stubbed floor printed next
     split = _where_time_goes(raw, env, raw_actions, env_actions, args.rounds)
     raw_in = split["raw"][0]
     for name, (inside, outside) in split.items():
         print(f"[where the time goes] {name:16s}: inside MetaWorld's step {inside:6.1f} us/step "
-              f"({inside - raw_in:+6.1f} vs raw), outside it {outside:6.1f} us/step (wall clock)")
+              f"({inside - raw_in:+6.1f} vs raw), outside it {outside:6.1f} us/step ({args.clock} clock)")
     # the same loops with MetaWorld's step replaced by a stub returning a fixed step output: the wrapper's and
     # torchrl's own time per step (warm caches: a floor, far less noisy than a difference of two rates)
     fixed = env.base_env.step(actions[0])

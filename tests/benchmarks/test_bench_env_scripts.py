@@ -19,13 +19,15 @@ def _run(script, *args):
 
 @pytest.mark.parametrize("clock", ["cpu", "wall"])
 def test_metaworld_bench_prints_overheads(clock):
-    stdout = _run("bench_metaworld_env.py", "--state-only", "--steps", "3", "--rounds", "5", "--clock", clock)
+    stdout = _run("bench_metaworld_env.py", "--state-only", "--steps", "3", "--rounds", "5", "--clock", clock, "--floors")
     assert f"5 rounds x 3 steps ({clock} clock), same final state as raw: True" in stdout
     for loop in ("raw + torch op", "inner _step", "evaluation loop", "rollout", "step+step_mdp", "step_and_maybe_reset"):
         assert any(line.startswith(f"[state only] {loop} ") and "overhead" in line for line in stdout.splitlines()), loop
     for name in ("raw", "inner _step", "evaluation loop"):
         assert f"[where the time goes] {name} " in stdout
     assert "[physics stubbed] us per step:" in stdout
+    for name in ("action via .numpy()", "+ obs as numpy", "+ output tensors", "+ TensorDicts (= _step)"):
+        assert f"[floors] {name} " in stdout
 
 
 def test_metaworld_bench_refuses_fewer_than_5_rounds():
