@@ -180,10 +180,10 @@ def output_device(device) -> torch.device | None:
 def action_array(action: torch.Tensor) -> np.ndarray:
     """The numpy view of an action tensor (detached and moved to the CPU only when it needs it).
 
-    One ``.numpy()`` call in the common case (a CPU tensor without grad): each further torch call between two
-    physics steps slows the physics step itself (``benchmarks/bench_metaworld_env.py``). ``.numpy()`` refuses a
-    tensor that requires grad (RuntimeError) or lives on another device (TypeError); those are detached / moved,
-    and anything else (e.g. an unsupported dtype) raises as ``.numpy()`` does.
+    One ``.numpy()`` call in the common case (a CPU tensor without grad) instead of three torch calls (about 1 us
+    less warm; no change of the step overhead measurable in ``benchmarks/bench_metaworld_env.py``). ``.numpy()``
+    refuses a tensor that requires grad (RuntimeError) or lives on another device (TypeError); those are detached /
+    moved, and anything else (e.g. an unsupported dtype) raises as ``.numpy()`` does.
     """
     try:
         return action.numpy()
@@ -228,8 +228,7 @@ _new_object = object.__new__
 def _unchecked_td(data: dict, device) -> TensorDict:
     """``TensorDict._new_unsafe(data, batch_size=(), device=device)`` for a flat dict of validated values that
     this TensorDict then owns: the same four attributes, set without its per-call checks (``is_compiling``,
-    MPS, the nested-dict scan; about 3 us a step for two TensorDicts, and less torch code between two physics
-    steps)."""
+    MPS, the nested-dict scan): about 3 us a step less warm for two TensorDicts."""
     if not UNCHECKED_TD_DIRECT:
         return TensorDict._new_unsafe(data, batch_size=EMPTY_SIZE, device=device)
     td = _new_object(TensorDict)
