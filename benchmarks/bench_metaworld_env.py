@@ -8,10 +8,12 @@ both sides replay the same actions (built before the timed loops: numpy rows for
 from the same task variation and start state, no reset is timed, and the overhead is the median over rounds
 of ``raw rate / our rate - 1``. Rounds are timed with this thread's CPU time by default (``--clock cpu``:
 the process is single-threaded, and time spent preempted by other jobs is left out); ``--clock wall`` uses
-``time.perf_counter``. Many short rounds (``--steps 250 --rounds 25``) are steadier than a few long ones.
+``time.perf_counter``. Many short rounds (``--steps 250 --rounds 20``) are steadier than a few long ones.
 The wrapper is driven six ways: our ``_step`` alone, the evaluation loop (``rollout_episodes``), ``rollout``
 (no early stop / the default ``break_when_any_done=True``), a hand loop of ``env.step`` + ``step_mdp`` and
-one of ``env.step_and_maybe_reset``.
+one of ``env.step_and_maybe_reset``. Also printed: a control (raw MetaWorld with one torch op before each step),
+where the extra time goes (inside MetaWorld's step, i.e. slowed physics, vs outside it), the wrapper's and
+TorchRL's own time per step with the physics stubbed, and with ``--floors`` our ``_step`` built up piece by piece.
 """
 from __future__ import annotations
 
