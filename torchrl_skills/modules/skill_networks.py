@@ -125,10 +125,12 @@ class _GRULayerFn(torch.autograd.Function):
         return dx, dh, dw_ih, dw_hh, d_gi2.sum(0), d_gh2.sum(0)
 
 
+@torch.compiler.disable
 def _gru_layer(x, h0, w_ih, w_hh, b_ih, b_hh):
     """One GRU layer (``nn.GRU``'s maths) over ``x [N, T, D]`` from ``h0 [N, H]`` → ``[N, T, H]``.
 
     On a CPU with gradients it runs :class:`_GRULayerFn`; otherwise one ``aten::gru`` call (cuDNN on a GPU).
+    ``torch.compile`` runs it eagerly (tracing the time loops would unroll them: > 10 min at 8 × 150).
     """
     if b_ih is None:
         b_ih = w_ih.new_zeros(w_ih.shape[0])
