@@ -8,7 +8,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_reference_step_has_our_layer_sizes_and_trains():
+def _tiny_reference(full: bool = False):
+    """The bench's RefDEPSStep and our model at the tiny size, and the reference's loss on a tiny batch."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
         import bench_skills as bs
@@ -16,11 +17,16 @@ def test_reference_step_has_our_layer_sizes_and_trains():
         sys.path.pop(0)
     cfg = bs.ref_config("tiny")
     model = bs.make_skill_model(cfg)
-    ref = bs.RefDEPSStep(cfg, model.encoder.feature_dim)
-    ours = sum(p.numel() for n, p in model.named_parameters() if "embed" not in n)  # the ref reads the language
-    assert sum(p.numel() for p in ref.parameters()) == ours
+    ref = bs.RefDEPSStep(cfg, model.encoder.feature_dim, full=full)
     td = bs.tiny_skill_batch(2, 6, config=cfg)
     loss = ref(torch.randn(2, 6, model.encoder.feature_dim), td[bs.keys.STATE], td[bs.keys.ACTION], td[bs.keys.MASK])
+    return model, ref, loss
+
+
+def test_reference_step_has_our_layer_sizes_and_trains():
+    model, ref, loss = _tiny_reference()
+    ours = sum(p.numel() for n, p in model.named_parameters() if "embed" not in n)  # the ref reads the language
+    assert sum(p.numel() for p in ref.parameters()) == ours
     loss.backward()
     assert torch.isfinite(loss) and all(p.grad is not None for p in ref.parameters())
 
@@ -36,16 +42,7 @@ def test_vs_reference_prints_a_ratio():
 
 
 def test_reference_whole_step_trains():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import bench_skills as bs
-    finally:
-        sys.path.pop(0)
-    cfg = bs.ref_config("tiny")
-    model = bs.make_skill_model(cfg)
-    ref = bs.RefDEPSStep(cfg, model.encoder.feature_dim, full=True)
-    td = bs.tiny_skill_batch(2, 6, config=cfg)
-    loss = ref(torch.randn(2, 6, model.encoder.feature_dim), td[bs.keys.STATE], td[bs.keys.ACTION], td[bs.keys.MASK])
+    _, ref, loss = _tiny_reference(full=True)
     loss.backward()
     assert torch.isfinite(loss) and all(p.grad is not None for p in ref.network_parameters())
     assert sum(p.numel() for p in ref.network_parameters()) < sum(p.numel() for p in ref.parameters())
