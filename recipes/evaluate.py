@@ -181,7 +181,7 @@ def checkpoint_kind(path, epoch: int = 0) -> tuple[str, Path]:
     from torchrl_skills.utils.training import resolve_checkpoint
 
     ckpt = resolve_checkpoint(path, epoch)
-    kind = read_checkpoint(ckpt, map_location="cpu").get("kind")
+    kind = read_checkpoint(ckpt, map_location="cpu", mmap=True).get("kind")  # the loader reads the weights once
     if kind not in KINDS:
         raise ValueError(f"{ckpt}: a checkpoint of kind {kind!r}; eval reads the kinds {sorted(KINDS)} "
                          f"(written by {', '.join(KINDS.values())})")

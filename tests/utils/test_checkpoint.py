@@ -38,3 +38,18 @@ def test_latest_and_errors(tmp_path):
         load_checkpoint(tmp_path / "missing.pt")
     with pytest.raises(KeyError, match=r"no module 'policy'.*\['net'\]"):
         load_checkpoint(tmp_path / "ckpt_0002.pt", {"policy": net})
+
+
+def test_read_checkpoint_with_mmap_sees_the_same_payload_and_the_same_errors(tmp_path):
+    """eval looks at a checkpoint's kind through mmap (the weights are not read), then loads it once."""
+    from torchrl_skills.utils.checkpoint import CorruptCheckpointError, read_checkpoint
+
+    net = torch.nn.Linear(3, 2)
+    path = save_checkpoint(tmp_path / "ckpt_0001.pt", {"net": net}, epoch=1, kind="toy")
+    mapped, full = read_checkpoint(path, mmap=True), read_checkpoint(path)
+    assert mapped["kind"] == full["kind"] == "toy" and mapped["epoch"] == 1
+    assert torch.equal(mapped["modules"]["net"]["weight"], full["modules"]["net"]["weight"])
+    path.write_bytes(path.read_bytes()[:100])
+    for mmap in (True, False):
+        with pytest.raises(CorruptCheckpointError, match="corrupt checkpoint, cannot be read"):
+            read_checkpoint(path, mmap=mmap)

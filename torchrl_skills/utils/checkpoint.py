@@ -160,11 +160,15 @@ def apply_checkpoint(
     return payload
 
 
-def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
-    """``torch.load`` of a checkpoint; a file that cannot be read raises :class:`CorruptCheckpointError`."""
+def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu", *, mmap: bool = False) -> dict:
+    """``torch.load`` of a checkpoint; a file that cannot be read raises :class:`CorruptCheckpointError`.
+
+    ``mmap=True`` maps the tensors instead of reading them (``torch.load(mmap=True)``): for a look at the payload's
+    other entries (``kind``, ``epoch``, ``model_config``) without reading every weight (0.02 s against 0.4-1.2 s for a
+    735 MB paper-size checkpoint here)."""
     path = Path(path)
     try:
-        payload = torch.load(path, map_location=map_location, weights_only=False)
+        payload = torch.load(path, map_location=map_location, weights_only=False, mmap=mmap)
     except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as err:
         raise CorruptCheckpointError(f"{path}: corrupt checkpoint, cannot be read ({type(err).__name__}: "
                                      f"{str(err).splitlines()[0] if str(err) else ''}); delete it to resume from "
