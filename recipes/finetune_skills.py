@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import ClassVar
 
 from torchrl_skills import keys
-from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _check_task_ids
+from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _check_task_ids, paper_optim
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
@@ -71,7 +71,7 @@ def paper() -> FinetuneSkillsConfig:
     """Paper A: 20 epochs, batch 2, 20 rollouts of <= 600 steps after every epoch, two 128-px cameras."""
     return FinetuneSkillsConfig(
         data=DataConfig(root="runs/skills/demos", tasks=["robosuite/Lift"], batch_size=2, num_demos=50),
-        optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        optim=paper_optim(),
         eval=EvalConfig(task="robosuite/Lift", num_rollouts=20, max_steps=600, image_size=128, every=1),
     )
 

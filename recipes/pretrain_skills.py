@@ -139,7 +139,7 @@ def paper() -> PretrainSkillsConfig:
     """Paper A's sizes (GPU): two 128-px cameras with ResNet-18, 1024-wide nets, K = 10, Z = 2, 20 epochs, batch 3."""
     return PretrainSkillsConfig(
         data=DataConfig(root="runs/skills/demos", batch_size=3), model=_model_config(),
-        optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        optim=paper_optim(),
         log=LogConfig(run_dir="runs/skills/pretrain"),
     )
 
@@ -152,19 +152,29 @@ LIBERO_TRAIN_DEMOS = 45
 LIBERO_VAL_DEMOS = 5
 
 
+def paper_optim() -> OptimConfig:
+    """Paper A's optimisation (Appendix C) for pretraining and finetuning alike: 20 epochs of Adam at lr 3e-4, a
+    checkpoint every 5 (the pretraining sizes PT = 5, 10, 15, 20), on a GPU."""
+    return OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda")
+
+
+def libero90_data(root: str = "runs/libero90/demos", batch_size: int = 3) -> DataConfig:
+    """Paper A's LIBERO-90 pretraining data: the 80 tasks outside Appendix B's 10, demos 0-44 of each for training
+    and 45-49 for the validation loss, from a dataset imported with import_libero."""
+    from torchrl_skills.envs.libero import paper_a_libero_split
+
+    train, _ = paper_a_libero_split()
+    return DataConfig(root=root, tasks=train, num_demos=LIBERO_TRAIN_DEMOS, val_demos=LIBERO_VAL_DEMOS,
+                      batch_size=batch_size)
+
+
 def libero90() -> PretrainSkillsConfig:
     """Paper A on LIBERO-90 (GPU): its 80 pretraining tasks (all but Appendix B's 10), demos 0-44 of each (45-49:
     the validation loss after every epoch), two 128²
     cameras with ResNet-18, 1024-wide nets, K = 10, Z = 2, 20 epochs of batch 3 at lr 3e-4, a checkpoint every 5.
     data.root is a dataset imported from the LIBERO-90 HDF5 files with import_libero (docs/libero.md)."""
-    from torchrl_skills.envs.libero import paper_a_libero_split
-
-    train, _ = paper_a_libero_split()
     return PretrainSkillsConfig(
-        data=DataConfig(root="runs/libero90/demos", tasks=train, num_demos=LIBERO_TRAIN_DEMOS,
-                        val_demos=LIBERO_VAL_DEMOS, batch_size=3),
-        model=_model_config(num_tasks=LIBERO_90_TASKS),
-        optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        data=libero90_data(), model=_model_config(num_tasks=LIBERO_90_TASKS), optim=paper_optim(),
         log=LogConfig(run_dir="runs/libero90/pretrain-skills"),
     )
 

@@ -40,7 +40,7 @@ import torch
 from torchrl_skills import keys
 from torchrl_skills.modules.bc import BCModelConfig
 from torchrl_skills.recipes import finetune_prise, finetune_skills, pretrain_prise, pretrain_skills, train_bc
-from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model
+from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model, paper_optim
 from torchrl_skills.utils import save_config
 from torchrl_skills.utils.training import DataConfig, EvalConfig, LogConfig, OptimConfig, PadObservation, epoch_lines
 
@@ -313,8 +313,7 @@ def paper() -> SkillsPipelineConfig:
         skill_model=_model_config(num_tasks=n, object_state_dim=0), bc_model=BCModelConfig(num_tasks=n),
         prise_model=_prise_model_config(num_tasks=n), prise_pretrain=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
         prise_finetune=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
-        pretrain=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"), pretrain_epochs=[5, 20],
-        finetune=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        pretrain=paper_optim(), pretrain_epochs=[5, 20], finetune=paper_optim(),
         eval=EvalConfig(num_rollouts=20, max_steps=600, image_size=128, every=1),
     )
 
@@ -335,7 +334,6 @@ def libero90() -> SkillsPipelineConfig:
     from torchrl_skills.recipes.pretrain_skills import LIBERO_90_TASKS, LIBERO_TRAIN_DEMOS, LIBERO_VAL_DEMOS
 
     train, held = paper_a_libero_split()
-    cuda = dict(device="cuda")
     return SkillsPipelineConfig(
         run_dir="runs/libero90", libero_dir="libero_90", train_demos=LIBERO_TRAIN_DEMOS, val_demos=LIBERO_VAL_DEMOS,
         collect=CollectConfig(train_tasks=_libero_tasks(train), heldout_tasks=_libero_tasks(held), demos_per_task=50,
@@ -343,10 +341,9 @@ def libero90() -> SkillsPipelineConfig:
                               cameras=["agentview", "robot0_eye_in_hand"], image_size=128),
         skill_model=_model_config(num_tasks=LIBERO_90_TASKS), bc_model=BCModelConfig(num_tasks=LIBERO_90_TASKS),
         prise_model=_prise_model_config(num_tasks=LIBERO_90_TASKS),
-        prise_pretrain=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, **cuda),
-        prise_finetune=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, **cuda),
-        pretrain=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, **cuda), pretrain_epochs=[5, 10, 15, 20],
-        finetune=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, **cuda),
+        prise_pretrain=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
+        prise_finetune=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
+        pretrain=paper_optim(), pretrain_epochs=[5, 10, 15, 20], finetune=paper_optim(),
         pretrain_batch_size=3, finetune_batch_size=2, seeds=[95, 96, 97], pretrain_per_seed=True,
         eval=EvalConfig(num_rollouts=20, max_steps=600, image_size=128, every=1, seed=0, seeding="offset"),
     )

@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass, field
 
 from torchrl_skills.modules.bc import BCModelConfig, make_bc_model
-from torchrl_skills.recipes.pretrain_skills import _check_task_ids
+from torchrl_skills.recipes.pretrain_skills import _check_task_ids, paper_optim
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
@@ -102,7 +102,7 @@ def paper() -> TrainBCConfig:
     """Paper A: ResNet-18 on two cameras, LSTM 1024, GMM head, 20 epochs at lr 3e-4 (batch 3 / 2 in finetuning)."""
     return TrainBCConfig(
         data=DataConfig(root="runs/skills/demos", batch_size=3), model=BCModelConfig(),
-        optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
+        optim=paper_optim(),
         eval=EvalConfig(task="robosuite/Lift", num_rollouts=20, max_steps=600, image_size=128, every=1),
         log=LogConfig(run_dir="runs/bc/pretrain"),
     )
@@ -115,16 +115,13 @@ def libero90() -> TrainBCConfig:
     data.batch_size=2 init_from=...; eval.every=0 here, so its epochs are evaluated afterwards with
     `torchrl-skills eval --preset libero90` in the LIBERO profile (or, run in that profile, eval.every=1
     eval.seeding=offset eval.seed=0 evaluates during training; `skills-pipeline --preset libero90` does all of it)."""
-    from torchrl_skills.envs.libero import paper_a_libero_split
-    from torchrl_skills.recipes.pretrain_skills import LIBERO_90_TASKS, LIBERO_TRAIN_DEMOS, LIBERO_VAL_DEMOS
+    from torchrl_skills.envs.libero import PAPER_A_LIBERO_HELDOUT
+    from torchrl_skills.recipes.pretrain_skills import LIBERO_90_TASKS, libero90_data
 
-    train, heldout = paper_a_libero_split()
+    first = PAPER_A_LIBERO_HELDOUT[0]  # the task a finetuning run on it evaluates
     return TrainBCConfig(
-        data=DataConfig(root="runs/libero90/demos", tasks=train, num_demos=LIBERO_TRAIN_DEMOS,
-                        val_demos=LIBERO_VAL_DEMOS, batch_size=3),
-        model=BCModelConfig(num_tasks=LIBERO_90_TASKS),
-        optim=OptimConfig(epochs=20, lr=3e-4, checkpoint_every=5, device="cuda"),
-        eval=EvalConfig(task=f"libero/libero_90/{heldout[0]}", dataset_task=heldout[0], num_rollouts=20, max_steps=600,
+        data=libero90_data(), model=BCModelConfig(num_tasks=LIBERO_90_TASKS), optim=paper_optim(),
+        eval=EvalConfig(task=f"libero/libero_90/{first}", dataset_task=first, num_rollouts=20, max_steps=600,
                         image_size=128, every=0),
         log=LogConfig(run_dir="runs/libero90/bc"),
     )
