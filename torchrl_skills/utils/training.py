@@ -387,8 +387,10 @@ class EvalConfig:
     """Rollout i's seed: 'hashed' (a hash of (seed, i)) or 'offset' (seed + i: LIBERO's init state i mod 50)."""
 
     def __post_init__(self):
-        if self.seeding not in ("hashed", "offset"):
-            raise ValueError(f"eval.seeding must be 'hashed' or 'offset', got {self.seeding!r}")
+        from torchrl_skills.evaluation.distributed import SEEDINGS
+
+        if self.seeding not in SEEDINGS:
+            raise ValueError(f"eval.seeding must be one of {SEEDINGS}, got {self.seeding!r}")
         if self.num_rollouts < 1:
             raise ValueError(f"eval.num_rollouts must be >= 1, got {self.num_rollouts}")
         if self.workers < 1 or self.backend not in ("process", "ray"):
