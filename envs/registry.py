@@ -41,7 +41,8 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["TaskSpec", "TASKS", "PAPER_A_SUITE", "register_task", "get_task", "list_tasks", "task_index", "make_env"]
+__all__ = ["TaskSpec", "TASKS", "PAPER_A_SUITE", "register_task", "get_task", "list_tasks", "task_index", "make_env",
+           "dataset_task_name"]
 
 log = logging.getLogger(__name__)
 
@@ -196,6 +197,19 @@ def get_task(name: str) -> TaskSpec:
                          "list_tasks(suite='libero', split='<suite>') lists the tasks of one")
     raise ValueError(f"unknown task {name!r}; registered tasks: {[n for n in TASKS if not n.startswith('libero/')]} "
                      "and the LIBERO tasks of list_tasks(suite='libero')")
+
+
+def dataset_task_name(task: str, names) -> str | None:
+    """The name under which a demo dataset's task table (``names``) holds the registry task ``task``: its registry
+    name (collected demos: ``"robosuite/Lift"``) or its env name (imported or synthetic demos: ``"Lift"``; a LIBERO
+    file's ``<TASK>``); None when it holds neither.
+
+    Examples:
+        >>> dataset_task_name("robosuite/Lift", {"Lift", "Stack"}), dataset_task_name("robosuite/Lift", {"Stack"})
+        ('Lift', None)
+    """
+    spec = get_task(task)
+    return next((n for n in (spec.name, spec.env_name) if n in names), None)
 
 
 def list_tasks(suite: str | None = None, split: str | None = None, *, with_expert: bool = False) -> list[TaskSpec]:

@@ -234,7 +234,7 @@ def task_ids(cfg: EvaluateConfig, model_config, payload: dict) -> dict[str, int 
     if int(getattr(model_config, "num_tasks", 0) or 0) <= 0:
         return {t: None for t in cfg.tasks}
     from torchrl_skills.data import DemoDataset
-    from torchrl_skills.envs.registry import get_task
+    from torchrl_skills.envs.registry import dataset_task_name
 
     root = cfg.dataset
     if not root:
@@ -250,11 +250,11 @@ def task_ids(cfg: EvaluateConfig, model_config, payload: dict) -> dict[str, int 
     table = {t["name"]: t["task_id"] for t in DemoDataset.open(root).metadata["tasks"]}
     out = {}
     for task in cfg.tasks:
-        names = (task, get_task(task).env_name)
-        hit = next((table[n] for n in names if n in table), None)
-        if hit is None:
+        name = dataset_task_name(task, table)
+        if name is None:
             raise ValueError(f"task {task!r} is not in the task table of {root} (tasks: {sorted(table)}), so the "
                              "model has no task id for it; pass dataset=<a dataset with it>")
+        hit = table[name]
         if hit >= model_config.num_tasks:
             raise ValueError(f"task {task!r} has id {hit} in {root}, but the model knows {model_config.num_tasks} tasks")
         out[task] = int(hit)

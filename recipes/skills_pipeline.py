@@ -457,12 +457,13 @@ def _short(task: str) -> str:
 
 
 def _dataset_name(task: str, names: set[str]) -> str:
-    """``task``'s name in a dataset's task table ``names``: its registry name (collected demos) or its last part
-    (imported LIBERO files are named by file, ``<TASK>``)."""
-    full = _registry_name(task)
-    for cand in (full, _short(full)):
-        if cand in names:
-            return cand
+    """``task``'s name in a dataset's task table ``names`` (:func:`~torchrl_skills.envs.registry.dataset_task_name`:
+    its registry name, or its env name as imported LIBERO files are named)."""
+    from torchrl_skills.envs.registry import dataset_task_name
+
+    name = dataset_task_name(task, names)
+    if name is not None:
+        return name
     raise ValueError(f"task {task!r} is not in the demo dataset (its tasks: {sorted(names)[:5]}{' ...' if len(names) > 5 else ''})")
 
 
