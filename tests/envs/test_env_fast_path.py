@@ -296,8 +296,8 @@ def test_action_array_detaches_and_raises_as_numpy_does():
 
 @pytest.mark.parametrize("suite", ["metaworld", "robosuite"])
 def test_evaluation_step_mdp_equals_torchrl(suite):
-    """The evaluation loop's lean step_mdp gives what env._step_mdp gives: same keys in the same order, same values,
-    for a few steps (the instruction shared with the step's output instead of cloned)."""
+    """The evaluation loop's lean step_mdp (its dict-level path) gives what env._step_mdp gives: same keys in the same
+    order, same values, for a few steps (the instruction shared with the step's output instead of cloned)."""
     from torchrl_skills.evaluation.rollout import _lean_step_mdp
 
     if suite == "metaworld":
@@ -311,11 +311,36 @@ def test_evaluation_step_mdp_equals_torchrl(suite):
             td.set(keys.ACTION, action)
             td = env.step(td)
             ours, ref = lean(td), env._step_mdp(td)
+            assert lean.flat_step(td, td["next"]) is not None  # the dict-level path is the one that ran
             assert list(ours.keys(True, True)) == list(ref.keys(True, True))
             assert list(ours["observation"].keys()) == list(ref["observation"].keys())
             assert (ours == ref).all()
             assert ours[keys.LANGUAGE] == ref[keys.LANGUAGE] == env.language_instruction
             assert ours["observation"] is not td["observation"]  # a new sub-tensordict, as torchrl's
+            td = ours
+    finally:
+        env.close()
+
+
+def test_evaluation_step_mdp_general_path_for_a_nested_entry():
+    """A root entry the dict-level path does not take (a sub-tensordict nested in "observation", e.g. written by a
+    policy) goes through the general path, which still gives what env._step_mdp gives."""
+    from tensordict import TensorDict
+
+    from torchrl_skills.evaluation.rollout import _lean_step_mdp
+
+    env = MetaWorldEnv("reach-v3", cameras=(), seed=0)
+    try:
+        lean = _lean_step_mdp(env)
+        td = env.reset()
+        for action in _actions(2, env.action_spec.shape[-1]):
+            td.set(keys.ACTION, action)
+            td.set(("observation", "policy_cache"), TensorDict({"h": torch.ones(2)}, []))
+            td = env.step(td)
+            assert lean.flat_step(td, td["next"]) is None
+            ours, ref = lean(td), env._step_mdp(td)
+            assert list(ours.keys(True, True)) == list(ref.keys(True, True))
+            assert (ours == ref).all()
             td = ours
     finally:
         env.close()

@@ -119,3 +119,39 @@ def test_step_loop_equals_env_rollout_for_a_recurrent_policy_with_transforms():
             if isinstance(x.get(key), torch.Tensor):
                 torch.testing.assert_close(x.get(key), y.get(key), msg=str(key))
         assert x.get(("next", "recurrent_state_h")).abs().sum() > 0
+
+
+@pytest.mark.parametrize("suite", ["robosuite", "metaworld"])
+def test_step_loop_steps_our_wrappers_directly_with_the_same_results(suite, monkeypatch):
+    """Our wrappers are stepped through ``env._step`` (no ``EnvBase.step``); a TransformedEnv and run_type_checks keep
+    ``env.step``. The kept entries (rewards -> returns, done, success) equal env.rollout's, episode for episode."""
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_skills.envs import make_env, make_expert
+    from torchrl_skills.evaluation import rollout as rollout_mod
+    from torchrl_skills.envs.shifts import NoisyPolicy
+
+    task = "robosuite/Lift" if suite == "robosuite" else "metaworld/reach-v3"
+    dense = {"env_kwargs": {"reward_shaping": True}} if suite == "robosuite" else {}  # returns that can differ
+    out = {}
+    for loop in ("step", "rollout"):
+        env = make_env(task, cameras=(), seed=0, horizon=25, terminate_on_success=True, **dense)
+        try:
+            assert rollout_mod._direct_step(env) == env._step
+            assert rollout_mod._direct_step(TransformedEnv(env)) is None
+            calls = []
+            step = env.step
+            monkeypatch.setattr(env, "step", lambda td: calls.append(1) or step(td), raising=False)
+            policy = NoisyPolicy(make_expert(env, seed=0), 0.3, seed=1)
+            policy.reset(1)
+            out[loop] = rollout_episodes(env, policy, 3, max_steps=25, seed=5, loop=loop)
+            if loop == "step":
+                assert not calls  # stepped through env._step
+                env.run_type_checks = True
+                assert rollout_mod._direct_step(env) is None
+        finally:
+            env.close()
+    a, b = out["step"], out["rollout"]
+    assert a.success.tolist() == b.success.tolist() and a.length.tolist() == b.length.tolist()
+    torch.testing.assert_close(a.returns, b.returns)
+    assert a.returns.abs().sum() > 0

@@ -224,13 +224,73 @@ def _lean_step_mdp(env):
             out[key] = value
         return _unchecked_td(out, td._device) if out else None
 
+    # keys_from_next as (key, None for a leaf / the leaf names of a flat sub-tree); None when a sub-tree is nested
+    flat_tree = [(key, None if sub is None else tuple(sub)) for key, sub in from_next.items()]
+    if not leaves_only or any(sub is not None and any(v is not None for v in sub.values()) for sub in from_next.values()):
+        flat_tree = None
+
+    tensor = torch.Tensor
+
+    def _plain(value) -> bool:  # an unbatched TensorDict without names whose entries are all leaves
+        if type(value) is not TensorDict or value._td_dim_names is not None or value.batch_size:
+            return False
+        for v in value._tensordict.values():
+            if type(v) is not tensor and is_tensor_collection(v):
+                return False
+        return True
+
+    def flat_step(td, nxt):
+        """lean_exclude + _place at the level of the entries' dicts, for a plain root and "next" whose sub-trees are
+        flat; None when a value breaks that (then the general path runs). The result's entries, in their order:
+        the root's (less the excluded ones), each taking its "next" value where keys_from_next names it (a flat
+        sub-tree: the root sub-tensordict's leaves, then the next ones over them), then the new keys of "next"."""
+        src, nd = td._tensordict, nxt._tensordict
+        out = {}
+        for key, value in src.items():
+            if key in exclude:
+                continue
+            if key in from_next and key in nd:
+                sub = from_next[key]
+                if sub is None:
+                    value = nd[key]  # what _place sets
+                else:
+                    nsub = nd[key]
+                    if not (_plain(value) and _plain(nsub)):
+                        return None
+                    entries, nsrc = dict(value._tensordict), nsub._tensordict
+                    for leaf in sub:
+                        if leaf in nsrc:
+                            entries[leaf] = nsrc[leaf]
+                    value = _unchecked_td(entries, value._device)
+            elif is_tensor_collection(value):
+                if not _plain(value):
+                    return None
+                value = _unchecked_td(dict(value._tensordict), value._device)  # what value.copy() builds
+            out[key] = value
+        for key, sub in flat_tree:
+            if key not in out and key in nd:
+                value = nd[key]
+                if sub is not None:
+                    if not _plain(value):
+                        return None
+                    nsrc = value._tensordict
+                    value = _unchecked_td({leaf: nsrc[leaf] for leaf in sub if leaf in nsrc}, value._device)
+                out[key] = value
+        return _unchecked_td(out, td._device)
+
     def step(td):
         nxt = td._get_str("next", None)
         if isinstance(td, LazyStackedTensorDict) or isinstance(nxt, LazyStackedTensorDict):
             return mdp(td)
+        if (flat_tree is not None and type(td) is TensorDict and type(nxt) is TensorDict and td._td_dim_names is None
+                and nxt._td_dim_names is None and not td.batch_size and not nxt.batch_size):
+            out = flat_step(td, nxt)
+            if out is not None:
+                return out
         out = lean_exclude(td, nxt)
         return _place(from_next, nxt, out if out is not None else td.empty())
 
+    step.flat_step = flat_step if flat_tree is not None else None  # for the tests: the dict-level path
     return step
 
 
@@ -244,6 +304,30 @@ def _any_true(flag: torch.Tensor) -> bool:
         return bool(flag.any())
 
 
+def _direct_step(env):
+    """``env._step`` when :meth:`EnvBase.step <torchrl.envs.EnvBase.step>` adds nothing to it, else ``None``.
+
+    That is the case for an unbatched wrapper of this package (:class:`~torchrl_skills.envs._common.FastStepMixin`:
+    its ``_step`` writes the reward and all three done flags itself, so ``_step_proc_data`` is a no-op) with
+    ``run_type_checks`` off, fed a plain root ``TensorDict`` with no ``"next"`` preset and no ``"_step"`` mask
+    (what :func:`_step_loop` checks per step). ``EnvBase.step`` then only asserts the batch size and runs
+    ``td.set("next", env._step(td))``: :func:`_step_loop` does that set itself (about 10 us a step less, and the
+    kept entries are read from the output directly). A ``TransformedEnv`` or any other env keeps ``env.step``.
+    """
+    from torchrl_skills.envs._common import FastStepMixin
+
+    if not isinstance(env, FastStepMixin) or env.run_type_checks or tuple(env.batch_size):
+        return None
+    return env._step
+
+
+def _keep_plan(keep: Sequence) -> list:
+    """``(key, key inside "next" or None)`` per kept entry, in order: the entries under ``"next"`` are read from the
+    step's output directly, the others from the root."""
+    return [(k, (k[1] if len(k) == 2 else k[1:]) if isinstance(k, tuple) and len(k) > 1 and k[0] == "next" else None)
+            for k in keep]
+
+
 def _step_loop(env, policy, max_steps: int, td: TensorDictBase | None = None, keep: Sequence | None = None) -> TensorDictBase:
     """One episode of an unbatched env, as ``env.rollout(max_steps, policy, break_when_any_done=True)`` runs it
     (reset, then policy / step / step_mdp until done or ``max_steps``), without its per-step generic machinery.
@@ -251,21 +335,31 @@ def _step_loop(env, policy, max_steps: int, td: TensorDictBase | None = None, ke
     ``td``: start from this reset output instead of resetting (benchmarks time the steps only). ``keep``: the
     entries to keep per step (e.g. ``("next", "done")``); the episode's ``[T]`` tensordict then holds only those
     (the ones present), which saves a copy of every step and the stack of whole steps. ``None`` keeps everything.
+    The wrappers of this package are stepped through ``env._step`` directly (:func:`_direct_step`).
     """
     from tensordict import TensorDict
     from torchrl.envs.utils import step_mdp
 
     mdp = _lean_step_mdp(env) if hasattr(env, "_step_mdp") else (lambda t: step_mdp(t, keep_other=True))
+    direct = _direct_step(env)
+    plan = _keep_plan(keep) if keep is not None else []
     td = env.reset() if td is None else td
     steps = []
     for i in range(max_steps):
         td = policy(td) if policy is not None else env.rand_action(td)
-        td = env.step(td)
+        if direct is not None and type(td) is TensorDict and not td.batch_size and "next" not in td._tensordict \
+                and "_step" not in td._tensordict:
+            out = direct(td)
+            td.set("next", out)
+        else:
+            td = env.step(td)
+            out = td.get("next")
         nxt = mdp(td)
         if keep is None:
             steps.append(td.copy())
         else:
-            steps.append({k: v for k in keep if (v := td.get(k, None)) is not None})
+            steps.append({k: v for k, inner in plan
+                          if (v := (td.get(k, None) if inner is None else out.get(inner, None))) is not None})
         if i == max_steps - 1:
             break
         done = nxt.get(keys.DONE, None)
