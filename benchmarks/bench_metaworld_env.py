@@ -2,11 +2,12 @@
 
 Run: ``OMP_NUM_THREADS=1 MUJOCO_GL=egl python benchmarks/bench_metaworld_env.py [--task pick-place-v3] [--steps 2000]``
 
-Prints one line per figure, with the load average. Raw and wrapped step rates are measured interleaved, in
->= 5 rounds, in one process (the machine is shared, so only ratios measured side by side are meaningful):
-both sides replay the same actions (built before the timed loops: numpy rows for MetaWorld, tensors for ours)
-from the same task variation and start state, no reset is timed, and the overhead is the median over rounds
-of ``raw rate / our rate - 1``. Rounds are timed with this thread's CPU time by default (``--clock cpu``:
+Prints one line per figure, with the load average. Raw and wrapped step rates are measured in >= 5 bracketed
+rounds in one process (the machine is shared, so only ratios measured side by side are meaningful): each way of
+stepping runs between two raw MetaWorld runs (``benchmarks/_rounds.py``), all replay the same actions (built before
+the timed loops: numpy rows for MetaWorld, tensors for ours) from the same task variation and start state, no reset
+is timed, and the overhead is the median over rounds of ``our time per step / mean of the two raw ones - 1``, with
+the 95 % confidence interval of that median and the rounds' 25-75th percentiles. Rounds are timed with this thread's CPU time by default (``--clock cpu``:
 the process is single-threaded, and time spent preempted by other jobs is left out); ``--clock wall`` uses
 ``time.perf_counter``. Many short rounds (``--steps 250 --rounds 20``) are steadier than a few long ones.
 The wrapper is driven six ways: our ``_step`` alone, the evaluation loop (``rollout_episodes``), ``rollout``
@@ -21,12 +22,15 @@ import argparse
 import os
 import statistics
 import time
+from functools import partial
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torchrl.envs.utils import step_mdp  # noqa: E402
+
+from _rounds import bracketed_rounds, median_ci, spread  # noqa: E402  (benchmarks/_rounds.py, beside this script)
 
 LOOPS = ("inner _step", "evaluation loop", "rollout", "rollout_break", "step+step_mdp", "step_and_maybe_reset")
 
@@ -245,36 +249,45 @@ def main() -> None:
     env = MetaWorldWrapper(
         ALL_V3_ENVIRONMENTS[args.task](), tasks=[variation], cameras=(), horizon=args.steps + 1, seed=0
     )
-    rates = {name: [] for name in ("raw", "raw + torch op", *LOOPS)}
-    same = True
-    for _ in range(args.rounds):
-        rate, end_raw = _raw_steps(raw, raw_actions)
-        rates["raw"].append(rate)
-        rates["raw + torch op"].append(_raw_steps(raw, raw_actions, touch=actions_t)[0])
-        for loop in LOOPS:
+    ends = {}
+
+    def raw_side():
+        rate, ends["raw"] = _raw_steps(raw, raw_actions)
+        return rate
+
+    def env_side(loop):
+        def side():
             rate, end = _env_steps(env, env_actions, loop)
-            rates[loop].append(rate)
-            same &= bool(np.allclose(end[:36], end_raw[:36], atol=1e-9))
+            ends["same"] = ends.get("same", True) and bool(np.allclose(end[:36], ends["raw"][:36], atol=1e-9))
+            return rate
+        return side
+
+    sides = {"raw + torch op": lambda: _raw_steps(raw, raw_actions, touch=actions_t)[0],
+             **{loop: env_side(loop) for loop in LOOPS}}
+    rates = bracketed_rounds(raw_side, sides, args.rounds)
     r = statistics.median(rates["raw"])
-    print(f"[state only] {args.rounds} rounds x {args.steps} steps ({args.clock} clock), same final state as raw: "
-          f"{same}; {_load()}")
+    print(f"[state only] {args.rounds} bracketed rounds x {args.steps} steps ({args.clock} clock), same final state as "
+          f"raw: {ends['same']}; {_load()}")
     print(f"[state only] raw metaworld step(): {r:8.1f} steps/s  ({1e3 / r:.3f} ms/step)")
-    for loop in ("raw + torch op", *LOOPS):
-        e = statistics.median(rates[loop])
-        overhead = statistics.median(100 * (a / b - 1) for a, b in zip(rates["raw"], rates[loop]))
-        print(f"[state only] {loop:22s}: {e:8.1f} steps/s  ({1e3 / e:.3f} ms/step)  overhead {overhead:5.1f}%")
+    for loop in sides:
+        e = statistics.median(rates[loop]["rates"])
+        med, q1, q3 = spread(rates[loop]["overheads_pct"])
+        lo, hi = median_ci(rates[loop]["overheads_pct"])
+        print(f"[state only] {loop:22s}: {e:8.1f} steps/s  ({1e3 / e:.3f} ms/step)  overhead {med:5.1f}% "
+              f"(95% CI of the median {lo:5.1f} to {hi:5.1f}; rounds' 25-75th percentiles {q1:5.1f} to {q3:5.1f})")
     print("[state only] 'raw + torch op' is MetaWorld's own step with one torch tensor indexing (~1 us, result unused) "
           "before each step: what any torch code between two physics steps costs the physics here (the floor of a "
-          "torch-based wrapper); 'evaluation loop' is what rollout_episodes runs")
+          "torch-based wrapper); 'evaluation loop' is what rollout_episodes runs. Each line's overhead is against the "
+          "raw runs just before and after it in each round (benchmarks/_rounds.py)")
     if args.floors:
-        floors = {name: [] for name in ("raw", *FLOORS)}
-        for _ in range(args.rounds):
-            floors["raw"].append(_raw_steps(raw, raw_actions)[0])
-            for i, name in enumerate(FLOORS):
-                floors[name].append(_floor_steps(env, env_actions, i))
+        floors = bracketed_rounds(lambda: _raw_steps(raw, raw_actions)[0],
+                                  {name: partial(_floor_steps, env, env_actions, i) for i, name in enumerate(FLOORS)},
+                                  args.rounds)
         for name in FLOORS:
-            overhead = statistics.median(100 * (a / b - 1) for a, b in zip(floors["raw"], floors[name]))
-            print(f"[floors] {name:24s}: overhead {overhead:5.1f}% over raw (interleaved, {args.clock} clock)")
+            med, _, _ = spread(floors[name]["overheads_pct"])
+            lo, hi = median_ci(floors[name]["overheads_pct"])
+            print(f"[floors] {name:24s}: overhead {med:5.1f}% (95% CI of the median {lo:5.1f} to {hi:5.1f}) over raw "
+                  f"(bracketed, {args.clock} clock)")
     # where the extra time goes: inside MetaWorld's step (the physics slowed by the code run between two steps)
     # or outside it (our + torchrl's code, run with cold caches), against the stubbed floor printed next
     split = _where_time_goes(raw, env, raw_actions, env_actions, args.rounds)

@@ -1,13 +1,15 @@
 """Benchmark RobosuiteEnv against raw robosuite: step rate, reset time, frame cost (prints figures; not a test).
 
-Measures, with rounds interleaved (raw, ours, raw, ours, ...) in one process so that background load hits both
-alike, and reports medians over the rounds:
+Measures in bracketed rounds (raw, ours 1, raw, ours 2, ..., raw: ``benchmarks/_rounds.py``) in one process so
+that background load and the machine's drifting speed hit both sides alike, and reports medians over the rounds
+with their 25-75th percentiles:
 
 1. env steps/s, raw ``robosuite.make(...).step`` vs ``RobosuiteEnv`` driven four ways: ``rollout`` (no early
    stop, the default ``break_when_any_done=True``), a hand loop of ``env.step`` + ``step_mdp`` and one of
    ``env.step_and_maybe_reset``; state-only and with 2 x 84^2 cameras (fast quality). Both sides replay the same
    float32 actions from the same seeded start (the final states are compared: same physics, same contacts), and
-   no reset is timed. The overhead is the median over rounds of ``raw rate / our rate - 1``;
+   no reset is timed. The overhead is the median over rounds of ``our time per step / the mean of the raw ones just
+   before and after it - 1``, with the 95 % confidence interval of that median and the rounds' 25-75th percentiles;
 2. reset time, ``hard_reset=True`` vs ``False``;
 3. step time with 2 x 84^2 cameras, render_quality ``"default"`` vs ``"fast"`` (and the mean frame difference).
 
@@ -35,6 +37,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torchrl.envs.utils import step_mdp  # noqa: E402
 
+from _rounds import bracketed_rounds, median_ci, spread  # noqa: E402  (benchmarks/_rounds.py, beside this script)
 from torchrl_skills.envs import _gl  # noqa: E402
 from torchrl_skills.envs.robosuite import RobosuiteEnv  # noqa: E402
 
@@ -128,27 +131,33 @@ def step_rates(task, cameras, size, steps, rounds, loops=LOOPS, clock=time.perf_
     touch, actions_t = actions_t, list(actions_t.unbind(0))
     raw = raw_env(task, cameras, size, fast=True)
     ours = RobosuiteEnv(task, cameras=cameras, image_size=size, horizon=10 * steps, seed=SEED)
-    controls = ("raw + torch op",) if control else ()
-    rates = {name: [] for name in ("raw", *controls, *loops)}
-    same_physics = True
-    for _ in range(rounds):
-        rate, end_raw = time_raw(raw, actions, clock)
-        rates["raw"].append(rate)
-        if control:
-            rates["raw + torch op"].append(time_raw(raw, actions, clock, touch=touch)[0])
-        for loop in loops:
+    ends = {}
+
+    def raw_side():
+        rate, ends["raw"] = time_raw(raw, actions, clock)
+        return rate
+
+    def our_side(loop):
+        def side():
             rate, end = time_ours(ours, actions_t, loop, clock)
-            rates[loop].append(rate)
-            same_physics &= bool(np.allclose(end, end_raw, atol=1e-9))
+            ends["same"] = ends.get("same", True) and bool(np.allclose(end, ends["raw"], atol=1e-9))
+            return rate
+        return side
+
+    sides = {"raw + torch op": lambda: time_raw(raw, actions, clock, touch=touch)[0]} if control else {}
+    sides.update({loop: our_side(loop) for loop in loops})
+    rates = bracketed_rounds(raw_side, sides, rounds)
     raw.close()
     ours.close()
-    out = {"steps_per_round": steps, "rounds": rounds, "same_final_state_as_raw": same_physics,
+    out = {"steps_per_round": steps, "rounds": rounds, "same_final_state_as_raw": ends["same"],
            "clock": "cpu" if clock is time.thread_time else "wall"}
     out["raw_steps_per_s"] = statistics.median(rates["raw"])
-    for loop in (*controls, *loops):
-        # per-round ratio (raw and ours measured back to back), then the median over rounds
-        ratios = [r / o - 1 for r, o in zip(rates["raw"], rates[loop])]
-        out[loop] = {"steps_per_s": statistics.median(rates[loop]), "overhead_pct": 100 * statistics.median(ratios)}
+    for name in sides:
+        # per-round ratio against the raw runs just before and after (benchmarks/_rounds.py), median over rounds
+        med, q1, q3 = spread(rates[name]["overheads_pct"])
+        out[name] = {"steps_per_s": statistics.median(rates[name]["rates"]), "overhead_pct": med,
+                     "overhead_pct_median_ci95": list(median_ci(rates[name]["overheads_pct"])),
+                     "overhead_pct_25_75": [q1, q3]}
     out["loadavg_1_5_15"] = os.getloadavg()
     return out
 
@@ -243,7 +252,9 @@ def main(argv=None):
           "load avg %.2f %.2f %.2f" % tuple(so["loadavg_1_5_15"]))
     for name, fig in so.items():
         if isinstance(fig, dict):
-            print(f"[state only] {name:22s}: {fig['steps_per_s']:8.1f} steps/s  overhead {fig['overhead_pct']:5.1f}%")
+            (lo, hi), (q1, q3) = fig["overhead_pct_median_ci95"], fig["overhead_pct_25_75"]
+            print(f"[state only] {name:22s}: {fig['steps_per_s']:8.1f} steps/s  overhead {fig['overhead_pct']:5.1f}% "
+                  f"(95% CI of the median {lo:5.1f} to {hi:5.1f}; rounds' 25-75th percentiles {q1:5.1f} to {q3:5.1f})")
     if args.json:
         tmp = args.json + ".tmp"
         with open(tmp, "w") as f:
