@@ -409,8 +409,9 @@ def rollout_episodes(
         make_env: builds a fresh env after a simulator error (the broken one is not used again; the ones built here
             are closed at the end). ``None``: keep the env (its next reset may recover it).
         max_consecutive_faults: abort after this many faulty rounds in a row.
-        loop: ``"step"`` (unbatched envs: a plain ``env.step`` + ``step_mdp`` loop, the same episodes as
-            ``env.rollout`` at about half of TorchRL's per-step cost; ``benchmarks/bench_metaworld_env.py``) or
+        loop: ``"step"`` (unbatched envs: a plain ``env.step`` + ``step_mdp`` loop, ``env._step`` for the wrappers
+            of this package, the same episodes as ``env.rollout`` at about half of TorchRL's per-step cost;
+            ``benchmarks/bench_metaworld_env.py``) or
             ``"rollout"`` (``env.rollout``; batched envs always use it).
         episode_seeds: one seed per episode (unbatched envs): before episode i, ``env.set_seed(episode_seeds[i])``
             and ``torch.manual_seed(episode_seeds[i])``, so an episode depends on its seed only, not on the episodes
