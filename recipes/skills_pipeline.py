@@ -671,21 +671,36 @@ def main(cfg: SkillsPipelineConfig) -> dict:
 
 
 def _summaries(table, n_boot: int) -> dict:
-    """Per method: Table 1's mean success / T-CV / S-CV / per-task means plus their bootstrap 95 % intervals."""
-    from torchrl_skills.evaluation.stats import table1_bootstrap
+    """Per method: Table 1's mean success / T-CV / S-CV / per-task means plus their bootstrap 95 % intervals, and
+    the Wilson 95 % interval of all the method's rollouts pooled (``ci_pooled_wilson``, with ``successes``).
+
+    The pooled interval is what the table shows for the mean when the bootstrap one is a point: when every rollout
+    of the row failed (or every one succeeded), every replicate is 0 (or 1), which says nothing about how low the
+    rate may be; ``wilson_interval(0, n)`` gives ``[0, z^2 / (n + z^2)]``. Pooling ignores the seed clustering, which
+    only matters when seeds differ, and here they do not."""
+    from torchrl_skills.evaluation.stats import table1_bootstrap, wilson_interval
 
     out = {}
     for m in table.methods():
         s = table.summary(m)
         boot = table1_bootstrap(table, m, n_boot=n_boot, seed=0)
         rows = table.filter(method=m).records
+        rollouts = int(sum(r.num_rollouts for r in rows))
+        successes = int(round(sum(r.success * r.num_rollouts for r in rows)))
         out[m] = {
             "mean_success": s["mean_success"], "t_cv": s["t_cv"], "s_cv": s["s_cv"], "per_task": s["per_task"],
             "num_tasks": s["num_tasks"], "num_seeds": s["num_seeds"],
-            "rollouts": int(sum(r.num_rollouts for r in rows)), "evaluations": len(rows),
+            "rollouts": rollouts, "successes": successes, "evaluations": len(rows),
             "ci": {k: [boot[k]["low"], boot[k]["high"]] for k in ("mean_success", "t_cv", "s_cv")},
+            "ci_pooled_wilson": list(wilson_interval(successes, rollouts)) if rollouts else [math.nan, math.nan],
         }
     return out
+
+
+def _degenerate(pair) -> bool:
+    """A bootstrap interval that is a single point (every replicate equal)."""
+    lo, hi = pair
+    return lo is not None and hi is not None and not math.isnan(lo) and lo == hi
 
 
 def _paired_tests(table, cfg: SkillsPipelineConfig, pts: list[int]) -> dict:
@@ -746,12 +761,20 @@ def _format_table(table, summary: dict, paired: dict) -> str:
     tasks = list(dict.fromkeys(r.task for r in table.records))
     head = ["method"] + [_short(t) for t in tasks] + ["Mean [95% CI]", "T-CV [95% CI]", "S-CV [95% CI]", "rollouts"]
     lines = [head]
+    pooled = []
     for m, s in summary.items():
+        mean_ci = _ci(s["ci"]["mean_success"])
+        if _degenerate(s["ci"]["mean_success"]) and "ci_pooled_wilson" in s:
+            mean_ci = _ci(s["ci_pooled_wilson"]) + "W"
+            pooled.append(f"{m} ({s['successes']}/{s['rollouts']})")
         lines.append([m] + [_fmt(s["per_task"].get(t)) for t in tasks] + [
-            f"{_fmt(s['mean_success'])} {_ci(s['ci']['mean_success'])}", f"{_fmt(s['t_cv'])} {_ci(s['ci']['t_cv'])}",
+            f"{_fmt(s['mean_success'])} {mean_ci}", f"{_fmt(s['t_cv'])} {_ci(s['ci']['t_cv'])}",
             f"{_fmt(s['s_cv'])} {_ci(s['ci']['s_cv'])}", str(s["rollouts"])])
     widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
     text = "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in lines)
+    if pooled:
+        text += ("\nW: the bootstrap interval of the mean is a single point (every rollout has the same outcome); shown "
+                 "instead is the Wilson 95% interval of all rollouts pooled: " + ", ".join(pooled))
     for name, p in paired.items():
         text += (f"\npaired test {name}: mean difference {p['mean_diff']:+.3f} over {p['n_pairs']} (task, seed) pairs, "
                  f"p = {_fmt(p['p_permutation'], 3)} (exact permutation), {_fmt(p['p_wilcoxon'], 3)} (Wilcoxon)")
@@ -796,7 +819,8 @@ def _results_markdown(cfg, table, summary, paired, seg, timings, collected, spen
         "```", _format_table(table, summary, paired) if len(table) else "(no evaluations)", "```", "",
         "Mean success averages tasks, seeds and evaluated finetuning epochs (Table 1's convention); T-CV is the "
         "coefficient of variation of the per-task means, S-CV the per-task CV across seeds averaged over tasks "
-        "(ddof 1). Intervals: percentile bootstrap (seeds within task, rollouts within cell).", "",
+        "(ddof 1). Intervals: percentile bootstrap (seeds within task, rollouts within cell); W: the pooled Wilson "
+        "interval, for a row whose rollouts all have the same outcome.", "",
     ]
     if seg:
         lines += ["## Skill segmentation of the demos (pretrained q, argmax k)", "",

@@ -186,3 +186,29 @@ def test_libero90_preset_is_paper_a_protocol():
     assert (ev.num_rollouts, ev.max_steps, ev.image_size, ev.every, ev.seed, ev.seeding) == (20, 600, 128, 1, 0, "offset")
     assert cfg.skill_model.num_tasks == 90 and cfg.skill_model.camera == "resnet18"
     assert S.resolved(cfg)["import"] == {"libero_dir": "libero_90", "files": 90}
+
+
+def test_an_all_failure_row_shows_the_pooled_wilson_interval_not_a_point():
+    """When every rollout of a row fails, every bootstrap replicate is 0 and its interval [0, 0]; the table shows the
+    Wilson 95 % interval of the pooled rollouts instead, [0, z^2 / (n + z^2)] (the Wilson bound at k = 0, by hand),
+    marked W and named below the table. A row with mixed outcomes keeps its bootstrap interval."""
+    from statistics import NormalDist
+
+    table = ResultsTable()
+    for task in ("a", "b"):
+        for seed in range(3):
+            table.add(method="skills", task=task, seed=seed, epoch=1, success=0.0, num_rollouts=20)
+            table.add(method="bc", task=task, seed=seed, epoch=1, success=(seed + 1) / 4, num_rollouts=20)
+    summary = S._summaries(table, n_boot=200)
+    assert summary["skills"]["ci"]["mean_success"] == [0.0, 0.0]
+    z = NormalDist().inv_cdf(0.975)
+    assert summary["skills"]["successes"] == 0 and summary["skills"]["rollouts"] == 120
+    assert summary["skills"]["ci_pooled_wilson"] == pytest.approx([0.0, z * z / (120 + z * z)])  # 0.031
+    assert summary["bc"]["successes"] == 60  # (5 + 10 + 15) * 2
+    text = S._format_table(table, summary, {})
+    skills_row = next(line for line in text.splitlines() if line.startswith("skills "))
+    bc_row = next(line for line in text.splitlines() if line.startswith("bc "))
+    assert "0.00 [0.00, 0.03]W" in skills_row
+    lo, hi = summary["bc"]["ci"]["mean_success"]
+    assert f"[{lo:.2f}, {hi:.2f}]" in bc_row and "W" not in bc_row.split("bc", 1)[1]
+    assert "Wilson 95% interval of all rollouts pooled: skills (0/120)" in text
