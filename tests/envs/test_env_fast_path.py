@@ -294,24 +294,21 @@ def test_action_array_detaches_and_raises_as_numpy_does():
         action_array(torch.zeros(2, dtype=torch.bfloat16))
 
 
-@pytest.mark.parametrize("suite", ["metaworld", "robosuite"])
-def test_evaluation_step_mdp_equals_torchrl(suite):
-    """The evaluation loop's lean step_mdp (its dict-level path) gives what env._step_mdp gives: same keys in the same
-    order, same values, for a few steps (the instruction shared with the step's output instead of cloned)."""
+def _check_lean_step_mdp(env, steps: int, flat: bool, before_step=None) -> None:
+    """Step ``env`` and compare the evaluation loop's lean step_mdp with ``env._step_mdp`` after every step: same keys
+    in the same order, same values; ``flat``: whether its dict-level path is the one that runs."""
     from torchrl_skills.evaluation.rollout import _lean_step_mdp
 
-    if suite == "metaworld":
-        env = MetaWorldEnv("pick-place-v3", cameras=(), seed=0, task_id=1)
-    else:
-        env = RobosuiteEnv("Lift", cameras=(), seed=0)
     try:
         lean = _lean_step_mdp(env)
         td = env.reset()
-        for action in _actions(3, env.action_spec.shape[-1]):
+        for action in _actions(steps, env.action_spec.shape[-1]):
             td.set(keys.ACTION, action)
+            if before_step is not None:
+                before_step(td)
             td = env.step(td)
             ours, ref = lean(td), env._step_mdp(td)
-            assert lean.flat_step(td, td["next"]) is not None  # the dict-level path is the one that ran
+            assert (lean.flat_step(td, td["next"]) is not None) == flat
             assert list(ours.keys(True, True)) == list(ref.keys(True, True))
             assert list(ours["observation"].keys()) == list(ref["observation"].keys())
             assert (ours == ref).all()
@@ -322,25 +319,23 @@ def test_evaluation_step_mdp_equals_torchrl(suite):
         env.close()
 
 
+@pytest.mark.parametrize("suite", ["metaworld", "robosuite"])
+def test_evaluation_step_mdp_equals_torchrl(suite):
+    """The evaluation loop's lean step_mdp (its dict-level path) gives what env._step_mdp gives: same keys in the same
+    order, same values, for a few steps (the instruction shared with the step's output instead of cloned)."""
+    if suite == "metaworld":
+        env = MetaWorldEnv("pick-place-v3", cameras=(), seed=0, task_id=1)
+    else:
+        env = RobosuiteEnv("Lift", cameras=(), seed=0)
+    _check_lean_step_mdp(env, 3, flat=True)
+
+
 def test_evaluation_step_mdp_general_path_for_a_nested_entry():
     """A root entry the dict-level path does not take (a sub-tensordict nested in "observation", e.g. written by a
     policy) goes through the general path, which still gives what env._step_mdp gives."""
     from tensordict import TensorDict
 
-    from torchrl_skills.evaluation.rollout import _lean_step_mdp
+    def nested(td):
+        td.set(("observation", "policy_cache"), TensorDict({"h": torch.ones(2)}, []))
 
-    env = MetaWorldEnv("reach-v3", cameras=(), seed=0)
-    try:
-        lean = _lean_step_mdp(env)
-        td = env.reset()
-        for action in _actions(2, env.action_spec.shape[-1]):
-            td.set(keys.ACTION, action)
-            td.set(("observation", "policy_cache"), TensorDict({"h": torch.ones(2)}, []))
-            td = env.step(td)
-            assert lean.flat_step(td, td["next"]) is None
-            ours, ref = lean(td), env._step_mdp(td)
-            assert list(ours.keys(True, True)) == list(ref.keys(True, True))
-            assert (ours == ref).all()
-            td = ours
-    finally:
-        env.close()
+    _check_lean_step_mdp(MetaWorldEnv("reach-v3", cameras=(), seed=0), 2, flat=False, before_step=nested)
