@@ -42,7 +42,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, set_interaction_type
 
 from torchrl_skills import keys
@@ -328,6 +328,15 @@ def _keep_plan(keep: Sequence) -> list:
             for k in keep]
 
 
+def _entry(td: TensorDictBase, key):
+    """``td.get(key, None)``, read from a plain TensorDict's own dict when ``key`` is a string naming a tensor."""
+    if type(key) is str and type(td) is TensorDict:
+        value = td._tensordict.get(key)
+        if type(value) is torch.Tensor:
+            return value
+    return td.get(key, None)
+
+
 def _step_loop(env, policy, max_steps: int, td: TensorDictBase | None = None, keep: Sequence | None = None) -> TensorDictBase:
     """One episode of an unbatched env, as ``env.rollout(max_steps, policy, break_when_any_done=True)`` runs it
     (reset, then policy / step / step_mdp until done or ``max_steps``), without its per-step generic machinery.
@@ -359,10 +368,10 @@ def _step_loop(env, policy, max_steps: int, td: TensorDictBase | None = None, ke
             steps.append(td.copy())
         else:
             steps.append({k: v for k, inner in plan
-                          if (v := (td.get(k, None) if inner is None else out.get(inner, None))) is not None})
+                          if (v := (_entry(td, k) if inner is None else _entry(out, inner))) is not None})
         if i == max_steps - 1:
             break
-        done = nxt.get(keys.DONE, None)
+        done = _entry(nxt, keys.DONE)
         if done is not None:  # torchrl sets done = terminated | truncated
             if _any_true(done):
                 break
