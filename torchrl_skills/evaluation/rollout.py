@@ -162,34 +162,16 @@ def _flag(td: TensorDictBase, key, shape) -> torch.Tensor:
     return torch.zeros(shape, dtype=torch.bool)
 
 
-def _place(tree: dict, src: TensorDictBase, dst: TensorDictBase) -> TensorDictBase:
-    """torchrl's ``_StepMDP._grab_and_place`` for the keys of ``tree``, sharing non-tensor leaves (the instruction
-    string of every step) instead of cloning them."""
-    for key, sub in tree.items():
-        val = src._get_str(key, None)
-        if val is None:
-            continue
-        if sub is not None:
-            out = dst._get_str(key, None)
-            if out is None or out.batch_size != val.batch_size:
-                out = val.empty(batch_size=val.batch_size)
-            val = _place(sub, val, out)
-        dst._set_str(key, val, validated=True, inplace=False, non_blocking=False)
-    return dst
-
-
 def _lean_step_mdp(env):
-    """``env._step_mdp`` (torchrl's key-aware ``step_mdp``: the same keys move from ``"next"`` to the root) without its
-    per-step clones; falls back to it for lazy stacks or ``keep_other=False``.
+    """``env._step_mdp`` (torchrl's key-aware ``step_mdp``: the same keys move from ``"next"`` to the root), built from
+    the entries' dicts with no TensorDict calls in the plain case; torchrl's own ``_step_mdp`` otherwise.
 
-    For a plain unbatched root ``TensorDict`` whose excluded entries are all leaves, torchrl's
-    ``_StepMDP._exclude`` (keep the root entries that are not excluded, tensor collections shallow-copied, in their
-    order) is done here with two of its copies skipped, the result the same once :func:`_place` has run: a root
-    entry that ``keys_from_next`` replaces wholesale (the instruction ``NonTensorData``) takes the ``"next"`` value
-    in its place at once instead of a clone, and a flat sub-``TensorDict`` (``"observation"``) is copied as
-    ``copy()`` would (same leaves, batch size and device, no names) without the generic clone. Non-tensor leaves of
-    ``"next"`` are shared, not cloned (:func:`_place`)."""
-    from tensordict import LazyStackedTensorDict, TensorDict
+    The plain case: an unbatched root ``TensorDict`` and ``"next"`` without names, whose excluded entries are leaves
+    and whose sub-tensordicts are flat (``"observation"``). The result holds what torchrl's gives, in the same order:
+    the root's entries less the excluded ones, each taking its ``"next"`` value where ``keys_from_next`` names it (a
+    sub-tree: the root sub-tensordict's leaves, then the next ones over them, in a new sub-tensordict), then the new
+    keys of ``"next"``. Non-tensor leaves (the instruction ``NonTensorData`` of every step) are shared, not cloned.
+    Lazy stacks, ``keep_other=False``, names, batches and nested entries take torchrl's path."""
     from tensordict.base import is_tensor_collection
 
     from torchrl_skills.envs._common import _unchecked_td
@@ -198,36 +180,10 @@ def _lean_step_mdp(env):
     if not getattr(mdp, "keep_other", False) or not hasattr(mdp, "keys_from_next"):
         return mdp
     exclude, from_next = mdp.exclude_from_root, mdp.keys_from_next
-    leaves_only = all(sub is None for sub in exclude.values())
-    replaced = {key for key, sub in from_next.items() if sub is None}
-
-    def lean_exclude(td, nxt):
-        if not leaves_only or type(td) is not TensorDict or td._td_dim_names is not None or td.batch_size:
-            return mdp._exclude(exclude, td, out=None)
-        nxt_entries = nxt._tensordict if type(nxt) is TensorDict else {}
-        out = {}
-        for key, value in td._tensordict.items():
-            if key in exclude:
-                continue
-            if is_tensor_collection(value):
-                if key in replaced and key in nxt_entries:
-                    value = nxt_entries[key]  # _place sets this very value here
-                elif (
-                    type(value) is TensorDict
-                    and value._td_dim_names is None
-                    and not value.batch_size
-                    and not any(is_tensor_collection(v) for v in value._tensordict.values())
-                ):  # what value.copy() builds: the same leaves in a new TensorDict
-                    value = _unchecked_td(dict(value._tensordict), value._device)
-                else:
-                    value = value.copy()
-            out[key] = value
-        return _unchecked_td(out, td._device) if out else None
-
-    # keys_from_next as (key, None for a leaf / the leaf names of a flat sub-tree); None when a sub-tree is nested
+    if any(sub is not None for sub in exclude.values()) or any(sub is not None and any(v is not None for v in sub.values()) for sub in from_next.values()):
+        return mdp  # an excluded sub-tree or a nested one: torchrl's path
+    # keys_from_next as (key, None for a leaf / the leaf names of a flat sub-tree)
     flat_tree = [(key, None if sub is None else tuple(sub)) for key, sub in from_next.items()]
-    if not leaves_only or any(sub is not None and any(v is not None for v in sub.values()) for sub in from_next.values()):
-        flat_tree = None
 
     tensor = torch.Tensor
 
@@ -240,10 +196,7 @@ def _lean_step_mdp(env):
         return True
 
     def flat_step(td, nxt):
-        """lean_exclude + _place at the level of the entries' dicts, for a plain root and "next" whose sub-trees are
-        flat; None when a value breaks that (then the general path runs). The result's entries, in their order:
-        the root's (less the excluded ones), each taking its "next" value where keys_from_next names it (a flat
-        sub-tree: the root sub-tensordict's leaves, then the next ones over them), then the new keys of "next"."""
+        """The plain case's result (see above); None when a value breaks it (then torchrl's path runs)."""
         src, nd = td._tensordict, nxt._tensordict
         out = {}
         for key, value in src.items():
@@ -252,7 +205,7 @@ def _lean_step_mdp(env):
             if key in from_next and key in nd:
                 sub = from_next[key]
                 if sub is None:
-                    value = nd[key]  # what _place sets
+                    value = nd[key]  # a leaf, or a collection replaced whole (the instruction): shared
                 else:
                     nsub = nd[key]
                     if not (_plain(value) and _plain(nsub)):
@@ -280,17 +233,14 @@ def _lean_step_mdp(env):
 
     def step(td):
         nxt = td._get_str("next", None)
-        if isinstance(td, LazyStackedTensorDict) or isinstance(nxt, LazyStackedTensorDict):
-            return mdp(td)
-        if (flat_tree is not None and type(td) is TensorDict and type(nxt) is TensorDict and td._td_dim_names is None
+        if (type(td) is TensorDict and type(nxt) is TensorDict and td._td_dim_names is None
                 and nxt._td_dim_names is None and not td.batch_size and not nxt.batch_size):
             out = flat_step(td, nxt)
             if out is not None:
                 return out
-        out = lean_exclude(td, nxt)
-        return _place(from_next, nxt, out if out is not None else td.empty())
+        return mdp(td)
 
-    step.flat_step = flat_step if flat_tree is not None else None  # for the tests: the dict-level path
+    step.flat_step = flat_step  # for the tests: the dict-level path
     return step
 
 
@@ -346,7 +296,6 @@ def _step_loop(env, policy, max_steps: int, td: TensorDictBase | None = None, ke
     (the ones present), which saves a copy of every step and the stack of whole steps. ``None`` keeps everything.
     The wrappers of this package are stepped through ``env._step`` directly (:func:`_direct_step`).
     """
-    from tensordict import TensorDict
     from torchrl.envs.utils import step_mdp
 
     mdp = _lean_step_mdp(env) if hasattr(env, "_step_mdp") else (lambda t: step_mdp(t, keep_other=True))
