@@ -764,7 +764,7 @@ def _format_table(table, summary: dict, paired: dict) -> str:
     pooled = []
     for m, s in summary.items():
         mean_ci = _ci(s["ci"]["mean_success"])
-        if _degenerate(s["ci"]["mean_success"]) and "ci_pooled_wilson" in s:
+        if _degenerate(s["ci"]["mean_success"]):
             mean_ci = _ci(s["ci_pooled_wilson"]) + "W"
             pooled.append(f"{m} ({s['successes']}/{s['rollouts']})")
         lines.append([m] + [_fmt(s["per_task"].get(t)) for t in tasks] + [
