@@ -7,9 +7,9 @@ rounds in one process (the machine is shared, so only ratios measured side by si
 stepping runs between two raw MetaWorld runs (``benchmarks/_rounds.py``), all replay the same actions (built before
 the timed loops: numpy rows for MetaWorld, tensors for ours) from the same task variation and start state, no reset
 is timed, and the overhead is the median over rounds of ``our time per step / mean of the two raw ones - 1``, with
-the 95 % confidence interval of that median and the rounds' 25-75th percentiles. Rounds are timed with this thread's CPU time by default (``--clock cpu``:
-the process is single-threaded, and time spent preempted by other jobs is left out); ``--clock wall`` uses
-``time.perf_counter``. Many short rounds (``--steps 250 --rounds 20``) are steadier than a few long ones.
+the 95 % confidence interval of that median and the rounds' 25-75th percentiles. Rounds are timed with this
+thread's CPU time by default (``--clock cpu``: the process is single-threaded, and time spent preempted by other jobs
+is left out); ``--clock wall`` uses ``time.perf_counter``. Many short rounds (``--steps 250 --rounds 20``) are steadier than a few long ones.
 The wrapper is driven six ways: our ``_step`` alone, the evaluation loop (``rollout_episodes``), ``rollout``
 (no early stop / the default ``break_when_any_done=True``), a hand loop of ``env.step`` + ``step_mdp`` and
 one of ``env.step_and_maybe_reset``. Also printed: a control (raw MetaWorld with one torch op before each step),

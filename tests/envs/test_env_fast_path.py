@@ -332,7 +332,7 @@ def test_evaluation_step_mdp_equals_torchrl(suite):
 
 def test_evaluation_step_mdp_general_path_for_a_nested_entry():
     """A root entry the dict-level path does not take (a sub-tensordict nested in "observation", e.g. written by a
-    policy) goes through the general path, which still gives what env._step_mdp gives."""
+    policy) goes through torchrl's own path: the result is still what env._step_mdp gives."""
     from tensordict import TensorDict
 
     def nested(td):

@@ -180,8 +180,9 @@ def _lean_step_mdp(env):
     if not getattr(mdp, "keep_other", False) or not hasattr(mdp, "keys_from_next"):
         return mdp
     exclude, from_next = mdp.exclude_from_root, mdp.keys_from_next
-    if any(sub is not None for sub in exclude.values()) or any(sub is not None and any(v is not None for v in sub.values()) for sub in from_next.values()):
-        return mdp  # an excluded sub-tree or a nested one: torchrl's path
+    nested = any(sub is not None and any(v is not None for v in sub.values()) for sub in from_next.values())
+    if nested or any(sub is not None for sub in exclude.values()):
+        return mdp  # a nested sub-tree, or an excluded one: torchrl's path
     # keys_from_next as (key, None for a leaf / the leaf names of a flat sub-tree)
     flat_tree = [(key, None if sub is None else tuple(sub)) for key, sub in from_next.items()]
 
