@@ -29,6 +29,7 @@ JOBS = {
     "finetune-skills": "finetune_skills",
     "train-bc": "train_bc",
     "skills-pipeline": "skills_pipeline",
+    "skills-acting": "skills_acting",
     "study-shift": "study_shift",
     "pretrain-prise": "pretrain_prise",
     "finetune-prise": "finetune_prise",

@@ -172,6 +172,7 @@ def learn_vocabulary(model, ds, bpe: BPEConfig, path: Path) -> dict:
 
 def main(cfg: PretrainPriseConfig) -> dict:
     """Stages I and II; returns the final metrics, the checkpoint and the tokenizer paths."""
+    from torchrl_skills.modules.normalization import fit_input_normalization
     from torchrl_skills.modules.prise import make_prise_model
     from torchrl_skills.objectives.prise import PriseLoss
 
@@ -181,6 +182,7 @@ def main(cfg: PretrainPriseConfig) -> dict:
     _check_task_ids(ds, cfg.model.num_tasks, "model")
     log.info("pretrain-prise: %d episodes, %d steps", ds.num_episodes, ds.num_steps)
     model = make_prise_model(cfg.model).to(cfg.optim.device)
+    fit_input_normalization(model, ds)  # the training demos' statistics, stored in every checkpoint
     loss = PriseLoss(model, **dataclasses.asdict(cfg.loss))
     loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
     logger = make_logger(cfg.log.backend, run_dir, "pretrain-prise", project=cfg.log.project)

@@ -24,7 +24,10 @@ import torch
 from torchrl_skills import keys
 from torchrl_skills.utils import make_logger
 from torchrl_skills.utils.distributed import is_main
-from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run, validation_loader
+from torchrl_skills.utils.training import (
+    ActingConfig, DataConfig, LogConfig, OptimConfig, acting_report, fit_model, format_acting, open_demos,
+    open_validation_demos, start_run, validation_loader,
+)
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +110,10 @@ class PretrainSkillsConfig:
     """Run directory and logger."""
     segmentation_demos: int = 4
     """Demos drawn in segmentation.png after training (0 = no figure)."""
+    acting: ActingConfig = field(default_factory=ActingConfig)
+    """What the pretrained model does as a policy: teacher-forced action scores and π^A's use of the state on the
+    validation (else training) demos, always; closed-loop rollouts on acting.tasks, against the pretrained BC of
+    acting.bc on the same initial states when given (acting.json)."""
 
     def __post_init__(self):
         if self.segmentation_demos < 0:
@@ -120,6 +127,7 @@ def smoke() -> PretrainSkillsConfig:
         data=DataConfig(root="runs/smoke/demos", batch_size=2), model=model,
         optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1),
         log=LogConfig(run_dir="runs/smoke/pretrain-skills", backend="none"), segmentation_demos=2,
+        acting=ActingConfig(tasks=["robosuite/Lift"], num_rollouts=1, max_steps=10),
     )
 
 
@@ -132,6 +140,7 @@ def cpu() -> PretrainSkillsConfig:
                         tasks=["robosuite/Stack", "robosuite/PickPlaceCan", "robosuite/PickPlaceMilk"]),
         model=model, optim=OptimConfig(epochs=30, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
         log=LogConfig(run_dir="runs/skills/pretrain"),
+        acting=ActingConfig(tasks=["robosuite/PickPlaceCan", "robosuite/Stack"], num_rollouts=20),
     )
 
 
@@ -279,8 +288,27 @@ def segmentation_report(model, ds, run_dir: Path, num_demos: int, name: str = "s
     return stats
 
 
+def pretrained_acting(model, cfg: PretrainSkillsConfig, ds, run_dir: Path) -> dict:
+    """:func:`~torchrl_skills.utils.training.acting_report` of the pretrained model (with the BC run of
+    ``cfg.acting.bc`` as the reference), logged and written to ``<run_dir>/acting.json``."""
+    import json
+    import os
+
+    from torchrl_skills.recipes.train_bc import load_bc_model
+    from torchrl_skills.utils.config import json_safe
+
+    bc = load_bc_model(cfg.acting.bc, device=cfg.optim.device)[0] if cfg.acting.bc else None
+    report = acting_report(model, cfg.acting, ds, open_validation_demos(cfg.data), bc_actor=bc)
+    log.info("pretrain-skills acting diagnostics:\n%s", format_acting(report))
+    tmp = run_dir / "acting.json.tmp"
+    tmp.write_text(json.dumps(json_safe(report), indent=1))
+    os.replace(tmp, run_dir / "acting.json")
+    return report
+
+
 def main(cfg: PretrainSkillsConfig) -> dict:
     """Pretrain; returns the final epoch's metrics, the checkpoint path and the segmentation statistics."""
+    from torchrl_skills.modules.normalization import fit_input_normalization
     from torchrl_skills.modules.skills import make_skill_model
     from torchrl_skills.objectives.parameterized_skills import ParameterizedSkillLoss
 
@@ -291,12 +319,14 @@ def main(cfg: PretrainSkillsConfig) -> dict:
     log.info("pretrain-skills: %d episodes, %d steps, tasks %s", ds.num_episodes, ds.num_steps,
              sorted({t["name"] for t in ds.metadata["tasks"] if t["task_id"] in set(ds.episode_task_ids)}))
     model = make_skill_model(cfg.model).to(cfg.optim.device)
+    fit_input_normalization(model, ds)  # the training demos' statistics, stored in every checkpoint
     loss = ParameterizedSkillLoss.from_model(model, **dataclasses.asdict(cfg.loss))
     loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
     logger = make_logger(cfg.log.backend, run_dir, "pretrain-skills", project=cfg.log.project)
     out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="skills", model_config=cfg.model, logger=logger,
                     desc="pretrain-skills", val_loader=validation_loader(cfg.data))
     stats = segmentation_report(model, ds, run_dir, cfg.segmentation_demos) if ds.num_episodes and is_main() else {}
+    acting = pretrained_acting(model, cfg, ds, run_dir) if is_main() else {}
     last = out["history"][-1] if out["history"] else {}
     return {
         "epochs": out["epoch"],
@@ -305,5 +335,6 @@ def main(cfg: PretrainSkillsConfig) -> dict:
         "final": {k: v for k, v in last.items() if isinstance(v, (int, float))},
         "segments": stats,
         "segmentation_png": str(run_dir / "segmentation.png") if cfg.segmentation_demos else None,
+        "acting": acting,
         "wall_time_s": round(time.time() - start, 1),
     }

@@ -42,7 +42,9 @@ from torchrl_skills.modules.bc import BCModelConfig
 from torchrl_skills.recipes import finetune_prise, finetune_skills, pretrain_prise, pretrain_skills, train_bc
 from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model, paper_optim
 from torchrl_skills.utils import save_config
-from torchrl_skills.utils.training import DataConfig, EvalConfig, LogConfig, OptimConfig, PadObservation, epoch_lines
+from torchrl_skills.utils.training import (
+    ActingConfig, DataConfig, EvalConfig, LogConfig, OptimConfig, PadObservation, epoch_lines, format_acting,
+)
 
 log = logging.getLogger(__name__)
 
@@ -185,6 +187,10 @@ class SkillsPipelineConfig:
     report_only: bool = False
     """Train and evaluate nothing: write the table from the cells that have finished (a progress report of a long
     run, e.g. while other processes run the missing cells); the missing cells are listed."""
+    acting: ActingConfig = field(default_factory=ActingConfig)
+    """The acting diagnostics of the pretrained skills and BC (no finetuning), beside Table 1: closed loop on
+    acting.tasks (pretraining tasks, in distribution, the same initial states for both), teacher-forced scores on
+    the validation demos (else the training demos) and π^A's use of the state."""
 
     def __post_init__(self):
         self.seeds = [int(s) for s in self.seeds]
@@ -239,7 +245,7 @@ def smoke() -> SkillsPipelineConfig:
         pretrain=OptimConfig(epochs=1, lr=1e-3, checkpoint_every=1), finetune=OptimConfig(epochs=1, lr=1e-3, checkpoint_every=1),
         pretrain_batch_size=2, finetune_batch_size=1, seeds=[95], pretrain_per_seed=False,
         eval=EvalConfig(num_rollouts=1, max_steps=5, cameras=[], object_state_dim=0, every=1),
-        bootstrap=200, log_backend="none",
+        bootstrap=200, log_backend="none", acting=ActingConfig(tasks=["robosuite/Stack"], num_rollouts=1, max_steps=5),
     )
 
 
@@ -263,6 +269,7 @@ def cpu() -> SkillsPipelineConfig:
         finetune=OptimConfig(epochs=50, lr=3e-3, checkpoint_every=25, grad_clip=1.0, num_threads=1),
         pretrain_batch_size=4, finetune_batch_size=2, seeds=[95, 96, 97], pretrain_per_seed=False,
         eval=EvalConfig(num_rollouts=20, max_steps=400, cameras=[], object_state_dim=0, every=50),
+        acting=ActingConfig(tasks=["robosuite/Lift", "robosuite/PickPlaceCan"], num_rollouts=20),
     )
 
 
@@ -315,6 +322,8 @@ def paper() -> SkillsPipelineConfig:
         prise_finetune=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
         pretrain=paper_optim(), pretrain_epochs=[5, 20], finetune=paper_optim(),
         eval=EvalConfig(num_rollouts=20, max_steps=600, image_size=128, every=1),
+        acting=ActingConfig(tasks=["robosuite/Lift", "robosuite/PickPlaceCan"], num_rollouts=20,
+                            cameras=["agentview", "robot0_eye_in_hand"], image_size=128),
     )
 
 
@@ -579,6 +588,12 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     timings["pretrain_s"] = round(time.time() - t0, 1)
     spent.add("pretrain_s", timings["pretrain_s"])
 
+    # --- what the pretrained models do as policies, on their own pretraining tasks
+    t0 = time.time()
+    acting = _acting(cfg, run, pre_seeds, data, names)
+    timings["acting_s"] = round(time.time() - t0, 1)
+    spent.add("acting_s", timings["acting_s"])
+
     # --- finetuning + evaluation, one cell per (seed, task, method, PT); a finished cell is reused
     table = ResultsTable()
     finetune_out: dict = {}
@@ -650,24 +665,87 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     rollout_segments = {f"{_short(k[1])}/{k[3]}/{k[0]}": o.get("rollout_segments", {})
                         for k, o in finetune_out.items() if k[2] == "skills"}
     timings["total_s"] = round(time.time() - start, 1)
-    text = _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent.totals())
+    text = _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent.totals(), acting)
     if missing:
         text += f"\n**Partial**: {len(missing)} of {len(cells)} cells have not finished: {', '.join(missing)}.\n"
     tmp = run / "results.md.tmp"
     tmp.write_text(text)
     os.replace(tmp, run / "results.md")
     log.info("skills-pipeline results:\n%s", _format_table(table, summary, paired) if len(table) else "(no evaluations)")
+    if acting:
+        log.info("skills-pipeline acting diagnostics (pretrained, no finetuning):\n%s", format_acting(acting))
     return {
         "summary": summary,
         "paired": paired,
         "table": _format_table(table, summary, paired) if len(table) else "",
         "pretrain_segments": seg,
+        "acting": acting,
         "rollout_segments": rollout_segments,
         "timings": timings,
         "missing_cells": missing,
         "demos": collected,
         "outputs": {name: str(run / name) for name in ("results.csv", "results.md", "success_curve.png", "segmentation.png")},
     }
+
+
+def _acting(cfg: SkillsPipelineConfig, run: Path, pre_seeds: list[int], data, names: set[str]) -> dict:
+    """The acting diagnostics of the pretrained skill model and BC of every pretraining seed
+    (:func:`~torchrl_skills.utils.training.acting_report`), each seed's cached in ``<run>/acting/seed<s>.json``; the
+    closed-loop counts are pooled over seeds (``"closed_loop"``), and ``"per_seed"`` keeps each report."""
+    from torchrl_skills.utils.config import json_safe
+    from torchrl_skills.utils.training import acting_report, open_demos, open_validation_demos
+
+    if not {"skills", "bc"} <= set(cfg.methods):
+        return {}
+    per_seed = {}
+    for seed in pre_seeds:
+        path = run / "acting" / f"seed{seed}.json"
+        if path.is_file():
+            per_seed[seed] = json.loads(path.read_text())
+            continue
+        skill_dir, bc_dir = run / "pretrain-skills" / f"seed{seed}", run / "pretrain-bc" / f"seed{seed}"
+        if cfg.report_only or not (skill_dir / "checkpoints").is_dir() or not (bc_dir / "checkpoints").is_dir():
+            continue
+        dc = data(cfg.collect.train_tasks, cfg.pretrain_batch_size, cfg.train_demos)
+        model, _ = finetune_skills.load_skill_model(skill_dir)
+        bc, _ = train_bc.load_bc_model(bc_dir)
+        acting = copy.deepcopy(cfg.acting)
+        acting.cameras, acting.image_size = list(cfg.collect.cameras), cfg.collect.image_size
+        acting.object_state_dim = 23 if cfg.collect.object_state_layout == "raw" else 0
+        log.info("skills-pipeline: acting diagnostics of the seed-%d pretrained skills and BC on %s", seed,
+                 acting.tasks or "(teacher-forced only)")
+        report = acting_report(model, acting, open_demos(dc), open_validation_demos(dc), bc_actor=bc)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(json_safe(report)))
+        os.replace(tmp, path)
+        per_seed[seed] = report
+    if not per_seed:
+        return {}
+    first = next(iter(per_seed.values()))
+    out = {"per_seed": per_seed, "teacher_forced": first["teacher_forced"], "state_use": first["state_use"],
+           "teacher_forced_on": first["teacher_forced_on"] + (f" (seed {next(iter(per_seed))})" if len(per_seed) > 1 else "")}
+    if all("closed_loop" in r for r in per_seed.values()):
+        from torchrl_skills.evaluation.stats import wilson_interval
+
+        pooled = {}
+        for name in first["closed_loop"]:
+            tasks = {}
+            for r in per_seed.values():
+                for t, c in r["closed_loop"][name]["tasks"].items():
+                    e = tasks.setdefault(t, {"successes": 0, "rollouts": 0, "max_steps": c["max_steps"]})
+                    e["successes"] += c["successes"]
+                    e["rollouts"] += c["rollouts"]
+            for e in tasks.values():
+                e["success"] = e["successes"] / e["rollouts"]
+                e["ci"] = list(wilson_interval(e["successes"], e["rollouts"]))
+            k, n = sum(e["successes"] for e in tasks.values()), sum(e["rollouts"] for e in tasks.values())
+            pooled[name] = {"tasks": tasks, "pooled": {"successes": k, "rollouts": n, "success": k / n,
+                                                       "ci": list(wilson_interval(k, n))}}
+        out["closed_loop"] = pooled
+        b = pooled["bc"]["pooled"]["success"]
+        out["ratio"] = pooled["skills"]["pooled"]["success"] / b if b else math.nan
+    return out
 
 
 def _summaries(table, n_boot: int) -> dict:
@@ -807,7 +885,7 @@ class _SpentTime:
         return dict(self.data)
 
 
-def _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent=None) -> str:
+def _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent=None, acting=None) -> str:
     held = ", ".join(_short(t) for t in cfg.collect.heldout_tasks)
     train = cfg.collect.train_tasks
     train_text = (", ".join(_short(t) for t in train) if len(train) <= 12
@@ -822,6 +900,11 @@ def _results_markdown(cfg, table, summary, paired, seg, timings, collected, spen
         "(ddof 1). Intervals: percentile bootstrap (seeds within task, rollouts within cell); W: the pooled Wilson "
         "interval, for a row whose rollouts all have the same outcome.", "",
     ]
+    if acting:
+        lines += ["## Acting in distribution (pretrained, no finetuning)", "",
+                  "Closed loop on pretraining tasks (the same initial states for both methods; pooled over the "
+                  "pretraining seeds), then the teacher-forced scores of the acting path:", "",
+                  "```", format_acting(acting), "```", ""]
     if seg:
         lines += ["## Skill segmentation of the demos (pretrained q, argmax k)", "",
                   f"mean segment length {seg['mean_segment_length']:.1f} steps, {seg['segments_per_episode']:.1f} "

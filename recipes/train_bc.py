@@ -153,6 +153,7 @@ def load_bc_model(path, epoch: int = 0, device="cpu"):
 def main(cfg: TrainBCConfig) -> dict:
     """Train (and, for stage=finetune, evaluate) the BC baseline; returns metrics and success per epoch."""
     from torchrl_skills.evaluation.plots import plot_success_curve
+    from torchrl_skills.modules.normalization import fit_input_normalization
     from torchrl_skills.objectives.bc import SequenceBCLoss
 
     start = time.time()
@@ -167,6 +168,7 @@ def main(cfg: TrainBCConfig) -> dict:
     seed_everything(cfg.optim.seed)
     ds = open_demos(cfg.data)
     _check_task_ids(ds, model_cfg.num_tasks, "model")
+    fit_input_normalization(actor, ds)  # a pretrained actor keeps its pretraining statistics
     loss = SequenceBCLoss(actor, gripper_dim=-1 if model_cfg.gripper else None)
     loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
     task_name = cfg.eval.dataset_task or (cfg.data.tasks[0] if cfg.data.tasks else "")

@@ -310,3 +310,27 @@ def test_prev_action_option_acting_matches_training_and_rollout():
     roll = env.rollout(5, a2, break_when_any_done=False)
     assert torch.equal(roll[keys.RECURRENT_STATE, "prev_action"][1:], roll[keys.ACTION][:-1])
     assert (roll[keys.RECURRENT_STATE, "prev_action"][0] == 0).all()
+
+
+def test_memoryless_priors_read_only_the_current_step_and_act_as_they_train():
+    """prior_memory=False: π^K / π^Z at step t depend on the step-t feature alone (changing earlier steps changes
+    nothing at t), carry no recurrent state, and the acting chain gives their sequence-mode outputs."""
+    model = _model(prior_memory=False)
+    cfg = model.config
+    assert model.pi_k.hidden_specs() == {} and model.pi_z.hidden_specs() == {}
+    td = tiny_skill_batch(2, 6, config=cfg)
+    seq = _sequence(model, td.clone())
+    other = td.clone()
+    other[keys.STATE][:, :3] = torch.randn(2, 3, cfg.state_dim)  # the past differs, step 3 onwards is the same
+    seq2 = _sequence(model, other)
+    assert torch.allclose(seq[PRIOR_LOGITS][:, 3:], seq2[PRIOR_LOGITS][:, 3:], atol=1e-6)
+    assert not torch.allclose(seq[PRIOR_LOGITS][:, :3], seq2[PRIOR_LOGITS][:, :3])
+    for t in range(6):
+        cur = model.encoder(td[:, t].clone())
+        model.pi_k(cur)
+        model.pi_z(cur)
+        assert torch.allclose(cur[PRIOR_LOGITS], seq[PRIOR_LOGITS][:, t], atol=1e-5)
+        assert torch.allclose(cur[PRIOR_LOC], seq[PRIOR_LOC][:, t], atol=1e-5)
+        assert ("next", *HIDDEN_PI_K) not in cur.keys(True)
+    actor = make_skill_actor(model, deterministic=True)
+    assert actor(td[:, 0].clone())[keys.ACTION].shape == (2, 7)

@@ -15,6 +15,7 @@ def _cfg(tmp_path, run="run", epochs=2):
     cfg.data.tasks = ["Stack", "PickPlaceCan", "PickPlaceMilk"]
     cfg.log.run_dir = str(tmp_path / run)
     cfg.optim.epochs = epochs
+    cfg.acting.tasks = ["robosuite/Stack"]
     return cfg
 
 

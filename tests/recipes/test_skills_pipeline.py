@@ -36,6 +36,18 @@ def test_pipeline_on_existing_demos(tmp_path):
     _check_outputs(out, tmp_path / "pipe", ["skills", "bc", "bc_untrained", "prise"], [95, 96])
     assert sum(out["pretrain_segments"]["usage"]) == pytest.approx(1.0)
     assert set(out["pretrain_segments"]["mechanism"]) >= {"posterior_entropy", "delta_zero_z", "delta_swap_skill"}
+    # the acting diagnostics (issue 24): both pretrained models rolled out on a pretraining task from the same
+    # initial states, the teacher-forced scores of both, π^A's use of the state; in results.md beside Table 1
+    acting = out["acting"]
+    for name in ("skills", "bc"):
+        (task, cell), = acting["closed_loop"][name]["tasks"].items()
+        assert task == "robosuite/Stack" and cell["rollouts"] == 1 and cell["max_steps"] == 5
+        assert cell["ci"][0] <= cell["success"] <= cell["ci"][1]
+    assert {"q_arm_mse", "prior_gripper_agreement", "c_saturated"} <= set(acting["teacher_forced"]["skills"])
+    assert "arm_mse" in acting["teacher_forced"]["bc"] and set(acting["state_use"]) == {
+        "c not saturated", "action varies within skills"}
+    assert "## Acting in distribution" in (tmp_path / "pipe" / "results.md").read_text()
+    assert (tmp_path / "pipe" / "acting" / "seed95.json").is_file()
     # the paired test skills vs BC over the 2 (task, seed) cells
     (name, p), = out["paired"].items()
     assert name == "skills vs bc" and p["n_pairs"] == 2 and 0.0 <= p["p_permutation"] <= 1.0

@@ -106,6 +106,9 @@ class BCModelConfig:
     min_scale: float = 1e-4
     """Floor on the GMM std (LIBERO: 1e-4). A larger floor (e.g. 0.05) keeps the NLL from being won by collapsing
     the scale of near-constant action dims, which small runs otherwise do instead of fitting the means."""
+    normalize_inputs: bool = True
+    """Standardise the proprio and object state per dimension with statistics of the training demos (stored in the
+    checkpoint, kept when finetuning), as the skill model does."""
 
     def __post_init__(self) -> None:
         if self.min_scale <= 0:
@@ -124,7 +127,7 @@ class BCModelConfig:
     def like(cls, skill_config, **overrides) -> "BCModelConfig":
         """The BC config with the same inputs/encoder as a :class:`~torchrl_skills.modules.skills.SkillModelConfig`."""
         names = ("image_keys", "camera", "camera_dim", "norm", "state_dim", "object_state_dim", "task_embedding_dim",
-                 "num_tasks", "task_embed_dim", "n_components", "arm_dim", "gripper")
+                 "num_tasks", "task_embed_dim", "n_components", "arm_dim", "gripper", "normalize_inputs")
         values = {n: getattr(skill_config, n) for n in names if hasattr(skill_config, n)}
         if hasattr(skill_config, "lstm_hidden"):
             values["lstm_hidden"] = skill_config.lstm_hidden

@@ -28,6 +28,7 @@ from torch import nn
 
 from torchrl_skills import keys
 from torchrl_skills.modules.heads import make_mlp
+from torchrl_skills.modules.normalization import InputNormalizer
 
 __all__ = [
     "SpatialSoftmax",
@@ -228,6 +229,9 @@ class ObservationEncoder(TensorDictModuleBase):
         task_embedding_dim (int): size of a given task embedding (``keys.TASK_EMBEDDING``; 0 = not used).
         num_tasks (int): if > 0, learn an ``nn.Embedding(num_tasks, task_embed_dim)`` of ``keys.TASK_ID``.
         task_embed_dim (int): size of the learned task embedding.
+        normalize (bool): standardise the proprio and the object state per dimension with statistics of the
+            training demos (:class:`~torchrl_skills.modules.normalization.InputNormalizer` buffers, set by
+            :func:`~torchrl_skills.modules.normalization.fit_input_normalization`; identity until then).
 
     Keys (change with :meth:`set_keys`): ``images`` (list), ``state``, ``object_state``, ``task_embedding``,
     ``task_id``, ``feature`` (written).
@@ -266,6 +270,7 @@ class ObservationEncoder(TensorDictModuleBase):
         task_embedding_dim: int = 0,
         num_tasks: int = 0,
         task_embed_dim: int = 32,
+        normalize: bool = False,
     ) -> None:
         super().__init__()
         self.camera_encoders = nn.ModuleList(camera_encoders)
@@ -287,6 +292,8 @@ class ObservationEncoder(TensorDictModuleBase):
         self.camera_dims = [int(getattr(e, "out_dim")) for e in self.camera_encoders]
         self.feature_dim = sum(self.camera_dims) + state_dim + object_state_dim + self.task_dim
         self._tensor_keys = self._AcceptedKeys(images=image_keys)
+        self.state_norm = InputNormalizer(state_dim) if normalize and state_dim > 0 else None
+        self.object_state_norm = InputNormalizer(object_state_dim) if normalize and object_state_dim > 0 else None
         self._update_keys()
 
     @property
@@ -306,6 +313,10 @@ class ObservationEncoder(TensorDictModuleBase):
             in_keys.append(k.task_id)
         self.in_keys = in_keys
         self.out_keys = [k.feature]
+        if self.state_norm is not None:
+            self.state_norm.key = k.state
+        if self.object_state_norm is not None:
+            self.object_state_norm.key = k.object_state
 
     def set_keys(self, **kwargs) -> "ObservationEncoder":
         """Changes keys (``images``, ``state``, ``object_state``, ``task_embedding``, ``task_id``, ``feature``)."""
@@ -366,8 +377,12 @@ class ObservationEncoder(TensorDictModuleBase):
             else:
                 out = enc(flat)
             parts.append(out.reshape(*lead, out.shape[-1]))
+        if state is not None and state.shape[-1] != self.state_dim:
+            raise ValueError(f"ObservationEncoder: {k.state!r} has {state.shape[-1]} dims, the model was built for "
+                             f"state_dim={self.state_dim}; build it with the env's state size")
         if state is not None:
-            parts.append(state.to(parts[0].dtype if parts else torch.get_default_dtype()))
+            state = state.to(parts[0].dtype if parts else torch.get_default_dtype())
+            parts.append(self.state_norm(state) if self.state_norm is not None else state)
         if self.object_state_dim > 0:
             obj = self._get(tensordict, k.object_state, "object state")
             if obj.shape[-1] != self.object_state_dim:
@@ -376,10 +391,8 @@ class ObservationEncoder(TensorDictModuleBase):
                     f"{self.object_state_dim}. Pad the env's object state as the training demos were "
                     f"(env.append_transform(PadObservation({k.object_state!r}, {self.object_state_dim})), from "
                     "torchrl_skills.utils.training), or build the model with the env's object_state_dim")
-            parts.append(obj.to(parts[0].dtype if parts else torch.get_default_dtype()))
-        if state is not None and state.shape[-1] != self.state_dim:
-            raise ValueError(f"ObservationEncoder: {k.state!r} has {state.shape[-1]} dims, the model was built for "
-                             f"state_dim={self.state_dim}; build it with the env's state size")
+            obj = obj.to(parts[0].dtype if parts else torch.get_default_dtype())
+            parts.append(self.object_state_norm(obj) if self.object_state_norm is not None else obj)
         if task is not None:
             parts.append(task)
         if not parts:

@@ -302,6 +302,9 @@ class PriseModelConfig:
     """Floor on the GMM std."""
     token_hidden: tuple = (1024, 1024)
     """Hidden layers of the token policy MLP."""
+    normalize_inputs: bool = True
+    """Standardise the proprio and object state per dimension with statistics of the training demos (stored in the
+    checkpoint, kept when finetuning), as the skill model and BC do."""
     vocab_size: int = 0
     """V, the BPE vocabulary of the token policy (0 = no token policy yet; set by PriseModel.add_token_policy)."""
     max_token_length: int = 0

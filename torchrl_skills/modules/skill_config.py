@@ -50,6 +50,10 @@ class SkillModelConfig:
     """π^K/π^Z: GRU layers (DEPS: 2)."""
     prior_head_hidden: tuple = (1024, 1024)
     """π^K/π^Z: head hidden layers."""
+    prior_memory: bool = True
+    """π^K/π^Z carry a causal GRU over s_1:t (paper / DEPS); False makes them memoryless per-step MLPs of the same
+    width on the step-t feature (a special case of π(k_t | s_1:t)): they cannot time a skill switch by counting
+    steps, only by what they observe."""
     prior_prev_action: bool = False
     """π^K/π^Z also read a_{t-1} (zeros at t = 0), as the paper's a_1:t-1; DEPS (default) does not."""
     param_min_scale: float = 1e-3
@@ -91,6 +95,11 @@ class SkillModelConfig:
     """Model the last action dim as a 2-way gripper categorical (actions in {-1, +1})."""
     action_min_scale: float = 1e-4
     """Floor on the GMM std (LIBERO: 1e-4)."""
+    normalize_inputs: bool = True
+    """Standardise every low-dimensional network input (the proprio and object state of the step feature that q,
+    π^K and π^Z read, and π^A's compressed observation) per dimension with statistics of the training demos, stored
+    in the checkpoint and kept when finetuning (as robomimic / LeRobot do). Off = raw inputs (the reference code),
+    on which π^A's tanh compression saturates."""
 
     def __post_init__(self) -> None:
         for name in ("num_skills", "param_dim", "n_param_sets", "q_hidden", "q_layers", "prior_hidden",

@@ -68,7 +68,7 @@ def encoder_from_config(cfg, *, film_dim: int = 0) -> ObservationEncoder:
     """The :class:`~torchrl_skills.modules.encoders.ObservationEncoder` of a model config (skill or BC).
 
     Reads ``image_keys``, ``camera``, ``camera_dim``, ``norm``, ``state_dim``, ``object_state_dim``,
-    ``task_embedding_dim``, ``num_tasks`` and ``task_embed_dim``; one camera encoder per image key, FiLM-ed by a
+    ``task_embedding_dim``, ``num_tasks``, ``task_embed_dim`` and ``normalize_inputs`` (absent = False); one camera encoder per image key, FiLM-ed by a
     ``film_dim``-d task vector when ``film_dim`` > 0.
 
     Examples:
@@ -80,6 +80,7 @@ def encoder_from_config(cfg, *, film_dim: int = 0) -> ObservationEncoder:
     return ObservationEncoder(
         cams, image_keys=list(cfg.image_keys), state_dim=cfg.state_dim, object_state_dim=cfg.object_state_dim,
         task_embedding_dim=cfg.task_embedding_dim, num_tasks=cfg.num_tasks, task_embed_dim=cfg.task_embed_dim,
+        normalize=bool(getattr(cfg, "normalize_inputs", False)),
     )
 
 
@@ -104,11 +105,11 @@ def make_skill_model(cfg: SkillModelConfig | None = None) -> SkillModel:
     prev = cfg.action_dim if cfg.prior_prev_action else 0
     pi_k = DiscreteSkillModule(DiscreteSkillPolicy(
         F_dim + prev, cfg.num_skills, hidden_size=cfg.prior_hidden, num_layers=cfg.prior_layers,
-        head_hidden=cfg.prior_head_hidden, late_dim=late,
+        head_hidden=cfg.prior_head_hidden, late_dim=late, memory=cfg.prior_memory,
     ), prev_action_dim=prev)
     pi_z = ContinuousSkillModule(ContinuousSkillPolicy(
         F_dim + prev, cfg.num_skills, cfg.param_dim, hidden_size=cfg.prior_hidden, num_layers=cfg.prior_layers,
-        head_hidden=cfg.prior_head_hidden, min_scale=cfg.param_min_scale, late_dim=late,
+        head_hidden=cfg.prior_head_hidden, min_scale=cfg.param_min_scale, late_dim=late, memory=cfg.prior_memory,
     ), prev_action_dim=prev)
     pi_a = SubpolicyModule(Subpolicy(
         cfg.subpolicy_state_dim, cfg.param_dim, variant=cfg.subpolicy, num_skills=cfg.num_skills,
@@ -116,6 +117,7 @@ def make_skill_model(cfg: SkillModelConfig | None = None) -> SkillModel:
         markov_w_hidden=cfg.markov_w_hidden, markov_head_input=cfg.markov_head_input,
         compression_hidden=cfg.compression_hidden, mlp_hidden=cfg.subpolicy_mlp, tanh_loc=cfg.action_tanh_loc,
         arm_dim=cfg.arm_dim, n_components=cfg.n_components, gripper=cfg.gripper, min_scale=cfg.action_min_scale,
+        normalize_state=cfg.normalize_inputs,
     )).set_keys(state=cfg.subpolicy_key)
     return SkillModel(encoder, q, pi_k, pi_z, pi_a, cfg)
 

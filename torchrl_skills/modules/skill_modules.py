@@ -216,11 +216,14 @@ class _SkillPriorModule(_KeyedModule):
 
     def _update_keys(self) -> None:
         k = self._tensor_keys
-        self.in_keys = [k.feature, k.is_init, k.hidden] + ([k.action, k.prev_action] if self.prev_action_dim else [])
-        self.out_keys = [getattr(k, name) for name in self._out_names] + [_next(k.hidden)]
+        carried = self.net.hidden_shape is not None
+        self.in_keys = [k.feature] + ([k.is_init, k.hidden] if carried else []) + (
+            [k.action, k.prev_action] if self.prev_action_dim else [])
+        self.out_keys = [getattr(k, name) for name in self._out_names] + ([_next(k.hidden)] if carried else [])
 
     def hidden_specs(self) -> dict:
-        return {self._tensor_keys.hidden: self.net.hidden_shape}
+        shape = self.net.hidden_shape
+        return {} if shape is None else {self._tensor_keys.hidden: shape}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self._tensor_keys
@@ -231,11 +234,13 @@ class _SkillPriorModule(_KeyedModule):
                 tensordict.set(getattr(k, name), value)
             return tensordict
         batch = feat.shape[:-1]
-        h = self._hidden(tensordict, "hidden", batch, self.net.hidden_shape, feat)
+        shape = self.net.hidden_shape
+        h = None if shape is None else self._hidden(tensordict, "hidden", batch, shape, feat)
         *outs, hn = self.net(self._prior_input(tensordict, feat, False).unsqueeze(-2), h)
         for name, dim, value in zip(self._out_names, self._time_dims, outs):
             tensordict.set(getattr(k, name), value.squeeze(dim))
-        tensordict.set(_next(k.hidden), hn)
+        if hn is not None:
+            tensordict.set(_next(k.hidden), hn)
         return tensordict
 
 
@@ -446,6 +451,8 @@ class SubpolicyModule(_KeyedModule):
         if self.net.recurrent:
             self.in_keys += [k.is_init, k.hidden_h, k.hidden_c]
             self.out_keys += [_next(k.hidden_h), _next(k.hidden_c)]
+        if self.net.state_norm is not None:
+            self.net.state_norm.key = k.state
 
     def hidden_specs(self) -> dict:
         if not self.net.recurrent:

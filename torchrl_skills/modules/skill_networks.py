@@ -27,6 +27,7 @@ from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from torchrl_skills.modules.heads import GMMGripperHead, make_mlp
+from torchrl_skills.modules.normalization import InputNormalizer
 
 __all__ = [
     "masked_mean", "VariationalNetwork", "DiscreteSkillPolicy", "ContinuousSkillPolicy", "Subpolicy",
@@ -320,25 +321,48 @@ class _CausalGRU(nn.Module):
         return out.reshape(*lead, T, out.shape[-1]), hn.transpose(0, 1).reshape(*lead, *self.hidden_shape)
 
 
+class _MarkovTrunk(nn.Module):
+    """The memoryless stand-in for :class:`_CausalGRU`: one ``Linear + ReLU`` per "layer" on the current step only,
+    so the output at t depends on x_t alone (no hidden state; ``hidden`` is ignored and returned as None)."""
+
+    hidden_shape = None
+
+    def __init__(self, in_dim: int, hidden_size: int, num_layers: int) -> None:
+        super().__init__()
+        layers, last = [], in_dim
+        for _ in range(num_layers):
+            layers += [nn.Linear(last, hidden_size), nn.ReLU()]
+            last = hidden_size
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor, hidden: torch.Tensor | None = None):
+        return self.net(x), None
+
+
 class _CausalGRUPolicy(nn.Module):
     """Shared trunk of π^K / π^Z: a causal GRU over ``x [*B, T, in_dim]`` followed by an MLP head.
 
     With ``late_dim > 0`` the last ``late_dim`` input features (the task embedding) skip the GRU and are
     concatenated to its output before the head, as the reference code (DEPS) feeds the language embedding.
+    With ``memory=False`` the GRU is replaced by a per-step MLP of the same width (:class:`_MarkovTrunk`): the
+    prediction at t reads only the step-t feature, so it cannot time the skill switches by counting steps.
     """
 
     def __init__(
         self, in_dim: int, out_dim: int, hidden_size: int, num_layers: int, head_hidden: Sequence[int], late_dim: int = 0,
+        memory: bool = True,
     ) -> None:
         super().__init__()
         if not 0 <= late_dim < in_dim:
             raise ValueError(f"{type(self).__name__}: late_dim must be in [0, in_dim={in_dim}), got {late_dim}.")
         self.late_dim = late_dim
-        self.rnn = _CausalGRU(in_dim - late_dim, hidden_size, num_layers)
+        trunk = _CausalGRU if memory else _MarkovTrunk
+        self.rnn = trunk(in_dim - late_dim, hidden_size, num_layers)
         self.head = make_mlp(hidden_size + late_dim, out_dim, head_hidden)
 
     @property
-    def hidden_shape(self) -> tuple[int, int]:
+    def hidden_shape(self) -> tuple[int, int] | None:
+        """``(layers, width)`` of the carried GRU state; None for the memoryless trunk."""
         return self.rnn.hidden_shape
 
     def _trunk(self, x: torch.Tensor, hidden: torch.Tensor | None):
@@ -364,9 +388,9 @@ class DiscreteSkillPolicy(_CausalGRUPolicy):
 
     def __init__(
         self, in_dim: int, num_skills: int, *, hidden_size: int = 1024, num_layers: int = 2,
-        head_hidden: Sequence[int] = (1024, 1024), late_dim: int = 0,
+        head_hidden: Sequence[int] = (1024, 1024), late_dim: int = 0, memory: bool = True,
     ) -> None:
-        super().__init__(in_dim, num_skills, hidden_size, num_layers, head_hidden, late_dim)
+        super().__init__(in_dim, num_skills, hidden_size, num_layers, head_hidden, late_dim, memory)
         self.num_skills = num_skills
 
     def forward(self, x: torch.Tensor, hidden: torch.Tensor | None = None):
@@ -388,9 +412,9 @@ class ContinuousSkillPolicy(_CausalGRUPolicy):
 
     def __init__(
         self, in_dim: int, num_skills: int, param_dim: int, *, hidden_size: int = 1024, num_layers: int = 2,
-        head_hidden: Sequence[int] = (1024, 1024), min_scale: float = 1e-3, late_dim: int = 0,
+        head_hidden: Sequence[int] = (1024, 1024), min_scale: float = 1e-3, late_dim: int = 0, memory: bool = True,
     ) -> None:
-        super().__init__(in_dim, num_skills * param_dim * 2, hidden_size, num_layers, head_hidden, late_dim)
+        super().__init__(in_dim, num_skills * param_dim * 2, hidden_size, num_layers, head_hidden, late_dim, memory)
         self.num_skills, self.param_dim, self.min_scale = num_skills, param_dim, min_scale
 
     def forward(self, x: torch.Tensor, hidden: torch.Tensor | None = None):
@@ -432,6 +456,9 @@ class Subpolicy(nn.Module):
         mlp_hidden (sequence of int): GMM head hidden layers (paper / DEPS: 1024, 1024).
         tanh_loc (bool): squash the GMM means with tanh (LIBERO's / DEPS's GMM head does).
         arm_dim, n_components, gripper, min_scale: see :class:`~torchrl_skills.modules.heads.GMMGripperHead`.
+        normalize_state (bool): standardise the compressed observation per dimension first (an
+            :class:`~torchrl_skills.modules.normalization.InputNormalizer`, fitted from the training demos; raw
+            robosuite proprio saturates the Markov compression's tanh).
 
     Forward:
         ``state [*B, T, S]``, ``z [*B, T, Z]`` or ``[*B, T, K, Z]`` (one z per skill, e.g. to marginalise k),
@@ -470,6 +497,7 @@ class Subpolicy(nn.Module):
         n_components: int = 1,
         gripper: bool = True,
         min_scale: float = 1e-4,
+        normalize_state: bool = False,
     ) -> None:
         super().__init__()
         if variant not in ("lstm", "markov"):
@@ -478,6 +506,7 @@ class Subpolicy(nn.Module):
             raise ValueError(f"Subpolicy: markov_head_input must be 'c_z' or 'c', got {markov_head_input!r}.")
         self.variant, self.state_dim, self.param_dim = variant, state_dim, param_dim
         self.markov_head_input = markov_head_input
+        self.state_norm = InputNormalizer(state_dim) if normalize_state else None
         self.skill_embed = nn.Embedding(num_skills, skill_embed_dim) if skill_embed_dim > 0 else None
         self.compression = None
         if variant == "lstm":
@@ -512,10 +541,14 @@ class Subpolicy(nn.Module):
         """
         if self.variant != "markov":
             raise ValueError("Subpolicy.compress: only the 'markov' variant has a compressed state.")
+        state = self._normalized(state)
         s = state.unsqueeze(-2) if z.ndim == state.ndim + 1 else state
         s1 = torch.cat([s, torch.ones_like(s[..., :1])], -1)  # [..., S+1]
         w = self.w(z).unflatten(-1, (self.markov_dim, self.state_dim + 1))
         return torch.tanh((w * s1.unsqueeze(-2)).sum(-1))
+
+    def _normalized(self, state: torch.Tensor) -> torch.Tensor:
+        return self.state_norm(state) if self.state_norm is not None else state
 
     def forward(self, state: torch.Tensor, z: torch.Tensor, skill: torch.Tensor | None = None, hidden=None):
         per_skill = z.ndim == state.ndim + 1
@@ -525,7 +558,7 @@ class Subpolicy(nn.Module):
             h0 = None
             if hidden is not None:
                 h0 = tuple(t.reshape(-1, *self.hidden_shape).transpose(0, 1).contiguous() for t in hidden)
-            out, (hn, cn) = self.lstm(state.reshape(-1, T, S), h0)
+            out, (hn, cn) = self.lstm(self._normalized(state).reshape(-1, T, S), h0)
             out = out.reshape(*lead, T, out.shape[-1])
             new_hidden = tuple(t.transpose(0, 1).reshape(*lead, *self.hidden_shape) for t in (hn, cn))
             if per_skill:

@@ -54,6 +54,7 @@ __all__ = [
     "validation_loader", "validation_metrics", "epoch_batches",
     "recurrent_env_transforms", "make_eval_env", "PadObservation", "evaluation_hook", "results_from_history", "epoch_lines",
     "resolve_checkpoint", "start_run", "fit_model", "load_model_checkpoint",
+    "ActingConfig", "demo_step_cap", "acting_tasks", "closed_loop_success", "acting_report", "format_acting",
 ]
 
 log = logging.getLogger(__name__)
@@ -399,6 +400,53 @@ class EvalConfig:
         if self.every < 0 or self.max_steps < 1:
             raise ValueError(f"eval.every must be >= 0 and eval.max_steps >= 1, got {self.every}, {self.max_steps}")
         self.cameras = list(self.cameras)
+
+
+@dataclass
+class ActingConfig:
+    """Closed-loop competence in distribution: rollouts of a pretrained policy on its own pretraining tasks.
+
+    The mechanism checks score q and z; they were all healthy on a skill model that succeeded 0/10 on its own
+    pretraining task where BC succeeded 7/10. So a pretraining run also acts on the tasks it was trained on."""
+
+    tasks: list[str] = field(default_factory=list)
+    """Pretraining tasks (registry names) to roll out after pretraining; empty = teacher-forced scores only."""
+    num_rollouts: int = 20
+    """Rollouts per task."""
+    max_steps: int = 0
+    """Step limit of a rollout; 0 = ``step_margin`` x the task's longest demo, at most the task's horizon."""
+    step_margin: float = 1.5
+    """With max_steps 0: the step limit in units of the task's longest training demo (0 = the task's horizon)."""
+    cameras: list[str] = field(default_factory=list)
+    """Cameras the env renders (as the demos; empty = state only)."""
+    image_size: int = 84
+    """Rendered image size (as the demos)."""
+    object_state_dim: int = 0
+    """Zero-pad the env's object_state to this size, as the demos were (0 = leave it)."""
+    seed: int = 1000
+    """Seed of the rollouts (rollout i from a seed of (seed, i): every policy meets the same initial states)."""
+    deterministic: bool = True
+    """Act with the mode of each distribution (as the held-out evaluation does)."""
+    workers: int = 1
+    """Processes that run the rollouts."""
+    bc: str = ""
+    """A train-bc pretraining run (or checkpoint) to roll out on the same tasks and initial states, with its
+    teacher-forced scores: the reference (empty = none)."""
+
+    def __post_init__(self):
+        self.tasks, self.cameras = list(self.tasks), list(self.cameras)
+        if self.num_rollouts < 1 or self.max_steps < 0 or self.workers < 1:
+            raise ValueError(f"acting.num_rollouts and acting.workers must be >= 1 and acting.max_steps >= 0, got "
+                             f"{self.num_rollouts}, {self.workers}, {self.max_steps}")
+        if not (self.step_margin == 0 or self.step_margin >= 1) or not math.isfinite(self.step_margin):
+            raise ValueError(f"acting.step_margin must be 0 (the task's horizon) or >= 1, got {self.step_margin}")
+
+    def eval_config(self, task: str, max_steps: int) -> "EvalConfig":
+        """The :class:`EvalConfig` of one task's rollouts."""
+        return EvalConfig(task=task, dataset_task=task, num_rollouts=self.num_rollouts, every=1, max_steps=max_steps,
+                          cameras=list(self.cameras), image_size=self.image_size,
+                          object_state_dim=self.object_state_dim, seed=self.seed, deterministic=self.deterministic,
+                          workers=self.workers)
 
 
 @dataclass
@@ -863,6 +911,159 @@ def load_model_checkpoint(path: str | os.PathLike, kind: str, build_fn: Callable
     payload = read_checkpoint(ckpt, map_location=device)
     if payload.get("kind") != kind or "model_config" not in payload:
         raise ValueError(f"{ckpt} is not a {recipe or kind} checkpoint (kind={payload.get('kind')!r})")
-    model = build_fn(payload["model_config"]).to(device)
+    model_config = dict(payload["model_config"])
+    # checkpoints written before input normalisation existed hold raw-input weights and no statistics
+    model_config.setdefault("normalize_inputs", False)
+    payload["model_config"] = model_config
+    model = build_fn(model_config).to(device)
     apply_checkpoint(payload, ckpt, {"model": model}, restore_rng=False)  # the file is read once
     return model, payload | {"path": str(ckpt)}
+
+
+def demo_step_cap(ds, task: str, margin: float, horizon: int) -> int:
+    """A rollout step limit for ``task``: ``ceil(margin x`` its longest demo in ``ds``), at most ``horizon`` (the
+    task's own); ``margin`` 0, or a task without demos in ``ds``, gives ``horizon``. A failing policy runs to the
+    limit, so a cap near the demos' length is what keeps failures from dominating the evaluation time."""
+    if not margin:
+        return int(horizon)
+    try:
+        tid = ds.task_id(task)
+    except KeyError:
+        return int(horizon)
+    lengths = [n for n, t in zip(ds.episode_lengths, ds.episode_task_ids) if t == tid]
+    return int(min(horizon, math.ceil(margin * max(lengths)))) if lengths else int(horizon)
+
+
+def acting_tasks(acting: ActingConfig, train_ds, *, task_ids: bool = True) -> tuple[list, list]:
+    """``([(registry task, task id or None)], [EvalConfig])`` of ``acting.tasks`` on the training demos
+    ``train_ds``: each task's id from the demos' task table, its step limit from ``acting`` (or
+    :func:`demo_step_cap`).
+
+    Raises:
+        ValueError: a task the demos do not train on (the in-distribution check rolls out pretraining tasks).
+    """
+    from torchrl_skills.envs.registry import dataset_task_name, get_task
+
+    names = {t["name"] for t in train_ds.metadata["tasks"]}
+    trained = {train_ds.tasks[i]["name"] for i in set(train_ds.episode_task_ids)}
+    tasks, evs = [], []
+    for t in acting.tasks:
+        name = dataset_task_name(t, names)
+        if name not in trained:
+            raise ValueError(f"acting.tasks: {t!r} is not one of this run's pretraining tasks ({sorted(trained)}); "
+                             "the in-distribution check rolls out tasks the model was trained on")
+        spec = get_task(t)
+        tasks.append((spec.name, train_ds.task_id(name) if task_ids else None))
+        evs.append(acting.eval_config(spec.name, acting.max_steps or demo_step_cap(train_ds, name, acting.step_margin,
+                                                                                   spec.horizon)))
+    return tasks, evs
+
+
+def closed_loop_success(make_actor: Callable[[], torch.nn.Module], tasks, eval_cfgs) -> dict:
+    """Closed-loop success of ``make_actor()`` on each ``(registry task, task id)`` of ``tasks``, with the
+    :class:`EvalConfig` of the same index in ``eval_cfgs`` (rollout i from a seed of (seed, i): two policies
+    evaluated with the same configs meet the same initial states).
+
+    Returns:
+        ``{"tasks": {task: {"successes", "rollouts", "success", "ci": [low, high], "mean_length", "max_steps",
+        "faults"}}, "pooled": {"successes", "rollouts", "success", "ci"}}`` with Wilson 95 % intervals.
+    """
+    from torchrl_skills.evaluation.stats import wilson_interval
+
+    per_task, total, wins = {}, 0, 0
+    for (task, task_id), ev in zip(tasks, eval_cfgs):
+        hook, close = evaluation_hook(ev, make_actor, epochs=1, task_id=task_id)
+        try:
+            res = hook(1, {})
+        finally:
+            close()
+        n = ev.num_rollouts
+        k = int(round(res["success_rate"] * n))
+        per_task[task] = {"successes": k, "rollouts": n, "success": k / n, "ci": list(wilson_interval(k, n)),
+                          "mean_length": res["mean_length"], "max_steps": ev.max_steps, "faults": res.get("faults", {})}
+        total, wins = total + n, wins + k
+    pooled = {"successes": wins, "rollouts": total, "success": wins / total if total else math.nan,
+              "ci": list(wilson_interval(wins, total)) if total else [math.nan, math.nan]}
+    return {"tasks": per_task, "pooled": pooled}
+
+
+def acting_report(model, acting: ActingConfig, train_ds, val_ds=None, *, bc_actor=None, label: str = "skills") -> dict:
+    """What a pretrained skill model (and, with ``bc_actor``, the pretrained BC) does as a policy.
+
+    * ``"teacher_forced"``: :func:`~torchrl_skills.evaluation.acting.skill_acting_diagnostics` (and BC's) on the
+      validation demos ``val_ds`` (the training demos when there are none; ``"teacher_forced_on"`` says which),
+      with :func:`~torchrl_skills.evaluation.acting.state_use_checks`;
+    * ``"closed_loop"``: with ``acting.tasks``, :func:`closed_loop_success` of the skill actor and of BC on those
+      pretraining tasks, from the same initial states, and ``"ratio"``: skills' pooled success over BC's.
+    """
+    from torchrl_skills.evaluation.acting import bc_acting_diagnostics, skill_acting_diagnostics, state_use_checks
+    from torchrl_skills.modules.skills import make_skill_actor
+
+    ds = val_ds if val_ds is not None and val_ds.num_episodes else train_ds
+    cfg = model.config
+    out: dict = {"teacher_forced_on": "validation demos" if ds is not train_ds else "training demos"}
+    diag = skill_acting_diagnostics(model, ds.episode_loader(8, shuffle=False))
+    out["teacher_forced"] = {label: diag}
+    out["state_use"] = state_use_checks(diag)
+    if bc_actor is not None:
+        out["teacher_forced"]["bc"] = bc_acting_diagnostics(bc_actor, ds.episode_loader(8, shuffle=False),
+                                                             arm_dim=cfg.arm_dim, gripper=cfg.gripper)
+    if acting.tasks:
+        tasks, evs = acting_tasks(acting, train_ds, task_ids=bool(cfg.num_tasks))
+        actors = {label: lambda: make_skill_actor(model, deterministic=acting.deterministic)}
+        if bc_actor is not None:
+            actors["bc"] = lambda: bc_actor
+        out["closed_loop"] = {}
+        for name, make in actors.items():
+            policy = model if name == label else bc_actor
+            was = policy.training
+            policy.eval()
+            try:
+                res = closed_loop_success(make, tasks, evs)
+            finally:
+                policy.train(was)
+            out["closed_loop"][name] = res
+            for t, r in res["tasks"].items():
+                log.info("acting in distribution: %s on %s %d/%d (Wilson 95%% [%.2f, %.2f]), <= %d steps", name, t,
+                         r["successes"], r["rollouts"], *r["ci"], r["max_steps"])
+        if bc_actor is not None:
+            s, b = out["closed_loop"][label]["pooled"]["success"], out["closed_loop"]["bc"]["pooled"]["success"]
+            out["ratio"] = s / b if b else math.nan
+    return out
+
+
+def format_acting(report: dict) -> str:
+    """The acting diagnostics as plain-text lines (closed loop per task with Wilson intervals, then the
+    teacher-forced scores and π^A's use of the state)."""
+    lines = []
+    cl = report.get("closed_loop") or {}
+    if cl:
+        names = list(cl)
+        tasks = list(next(iter(cl.values()))["tasks"])
+        lines.append("closed loop on pretraining tasks (in distribution; successes/rollouts [Wilson 95%]):")
+        for name in names:
+            cells = [f"{t.rsplit('/', 1)[-1]} {r['successes']}/{r['rollouts']} [{r['ci'][0]:.2f}, {r['ci'][1]:.2f}]"
+                     for t, r in ((t, cl[name]["tasks"][t]) for t in tasks)]
+            p = cl[name]["pooled"]
+            lines.append(f"  {name:<8} " + "  ".join(cells) + f"  pooled {p['successes']}/{p['rollouts']} "
+                         f"{p['success']:.2f} [{p['ci'][0]:.2f}, {p['ci'][1]:.2f}]")
+        if "ratio" in report:
+            lines.append(f"  skills / BC pooled success: {report['ratio']:.2f} (issue 24 asks >= 0.9)")
+    tf = report.get("teacher_forced") or {}
+    if tf:
+        lines.append(f"teacher-forced on the {report.get('teacher_forced_on', 'demos')}:")
+        for name, d in tf.items():
+            if "q_arm_mse" in d:
+                lines.append(
+                    f"  {name:<8} q path: arm MSE {d['q_arm_mse']:.4f}, gripper agreement {d['q_gripper_agreement']:.3f}; "
+                    f"prior path: arm MSE {d['prior_arm_mse']:.4f}, gripper {d['prior_gripper_agreement']:.3f} "
+                    f"(always-open {d['gripper_open_fraction']:.3f})")
+                lines.append(
+                    f"  {'':<8} pi^A's use of the state: |c| > 0.99 on {100 * d['c_saturated']:.1f} % of entries, c std "
+                    f"within q segments {d['c_segment_std']:.3f}, action std within segments {d['action_segment_std']:.3f} "
+                    f"(demos {d['demo_action_segment_std']:.3f})")
+            else:
+                lines.append(f"  {name:<8} arm MSE {d['arm_mse']:.4f}, gripper agreement {d.get('gripper_agreement', math.nan):.3f}")
+    if "state_use" in report:
+        lines.append("  state-use checks: " + ", ".join(f"{k}: {'pass' if v else 'FAIL'}" for k, v in report["state_use"].items()))
+    return "\n".join(lines)

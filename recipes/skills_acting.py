@@ -1,0 +1,541 @@
+"""Can parameterized skills act on the tasks they were pretrained on? A study of skill-model variants against BC.
+
+``torchrl-skills skills-acting --preset cpu`` (about 2 h on 2 cores; resumable by cell)
+
+Collects (or reads) demos of the pretraining tasks, with ``train_demos`` training and ``val_demos`` validation
+demos per task. Then, for each seed, it pretrains multitask BC (the reference) and every skill-model variant on
+the training demos, and measures each one as a policy (:func:`~torchrl_skills.utils.training.acting_report`):
+
+* closed-loop success on the ``acting.tasks`` (pretraining tasks, in distribution), ``acting.num_rollouts`` rollouts
+  per task from the same initial states for every method;
+* teacher-forced action error and gripper agreement on the validation demos, π^A's use of the state (saturation
+  of c, spreads within q's segments) and the mechanism scores of the pretrained q.
+
+A variant is ``"name: key=value, key=value"`` over :class:`Variant`'s fields (``model.*``, ``loss.*``,
+``pretrain.*``, ``deterministic``), e.g. ``"markov3: model.markov_dim=3"``. Each (method, seed) is one cell:
+its result is written atomically to ``<run_dir>/cells/<method>__seed<seed>.json`` and a rerun skips it, so a
+killed study resumes where it stopped, and several processes can share the cells (``methods=[...]`` /
+``seeds=[...]``) before ``report_only=true`` aggregates.
+
+Outputs: ``acting.csv`` (one row per method, seed and task), ``acting.md`` (the ablation table: success per task
+pooled over seeds with its Wilson 95 % interval, the mean over seeds with a bootstrap interval over seeds, the
+ratio to BC with its bootstrap interval and the paired test over (seed, task) cells, the teacher-forced scores) and
+``acting.png``.
+
+Choose defaults here, on the pretraining tasks and the validation demos, never on the held-out tasks' success.
+"""
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import io
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from torchrl_skills.modules.bc import BCModelConfig
+from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model
+from torchrl_skills.utils.config import apply_overrides, json_safe, save_config
+from torchrl_skills.utils.training import ActingConfig, DataConfig, LogConfig, OptimConfig
+
+log = logging.getLogger(__name__)
+
+
+def _suite_train() -> list[str]:
+    from torchrl_skills.envs.registry import PAPER_A_SUITE
+
+    return list(PAPER_A_SUITE["train"])
+
+
+@dataclass
+class Variant:
+    """What a variant may change: the skill model, its loss, its pretraining, and how it acts."""
+
+    model: object = field(default_factory=_model_config)
+    """SkillModelConfig."""
+    loss: SkillLossConfig = field(default_factory=SkillLossConfig)
+    """Pretraining loss weights."""
+    pretrain: OptimConfig = field(default_factory=OptimConfig)
+    """Pretraining epochs, lr, ..."""
+    deterministic: bool = True
+    """Act with the mode of each distribution (False: sample k, z and the action)."""
+
+
+def parse_variant(spec: str, base: Variant) -> tuple[str, Variant]:
+    """``"name: key=value, key=value"`` → ``(name, base with the overrides)``.
+
+    Examples:
+        >>> name, v = parse_variant("m3: model.markov_dim=3, deterministic=false", Variant())
+        >>> name, v.model.markov_dim, v.deterministic
+        ('m3', 3, False)
+    """
+    name, sep, rest = spec.partition(":")
+    name = name.strip()
+    if not name or not name.replace("_", "").replace("-", "").isalnum():
+        raise ValueError(f"variant {spec!r}: give it a name of letters, digits, '_' or '-' before ':' "
+                         "(e.g. 'markov3: model.markov_dim=3')")
+    if name == "bc":
+        raise ValueError("variant name 'bc' is taken by the BC reference")
+    overrides = [o.strip() for o in rest.split(",") if o.strip()] if sep else []
+    return name, apply_overrides(copy.deepcopy(base), overrides)
+
+
+@dataclass
+class SkillsActingConfig:
+    """skills-acting: demos of the pretraining tasks in, the closed-loop competence of skill variants against BC out."""
+
+    run_dir: str = "runs/skills-acting"
+    """Everything goes under this directory (demos/, cells/, one run directory per cell, the tables)."""
+    demos: str = ""
+    """An existing demo dataset of the pretraining tasks (empty = collect into <run_dir>/demos)."""
+    tasks: list[str] = field(default_factory=_suite_train)
+    """The pretraining tasks (registry names)."""
+    demos_per_task: int = 12
+    """Scripted demos collected per task: the first train_demos train, the next val_demos validate."""
+    collect_seed: int = 0
+    """Seed of the collection."""
+    collect_horizon: int = 400
+    """Step limit of a collection episode."""
+    train_demos: int = 10
+    """Training demos per task."""
+    val_demos: int = 2
+    """Validation demos per task (teacher-forced scores; the validation loss of every epoch)."""
+    batch_size: int = 4
+    """Episodes per pretraining batch."""
+    base: Variant = field(default_factory=Variant)
+    """The skill model, loss and pretraining every variant starts from."""
+    variants: list[str] = field(default_factory=lambda: ["default:"])
+    """The skill variants, ``"name: key=value, ..."`` over the fields of ``base`` (e.g. ``"m3: model.markov_dim=3"``)."""
+    bc_model: BCModelConfig = field(default_factory=BCModelConfig)
+    """The BC reference's model."""
+    bc_pretrain: OptimConfig = field(default_factory=OptimConfig)
+    """The BC reference's pretraining."""
+    seeds: list[int] = field(default_factory=lambda: [95, 96, 97])
+    """Seeds: every method is pretrained and evaluated once per seed."""
+    methods: list[str] = field(default_factory=list)
+    """Run only these methods ("bc" or variant names; empty = all)."""
+    acting: ActingConfig = field(default_factory=lambda: ActingConfig(
+        tasks=["robosuite/Lift", "robosuite/PickPlaceCan"], num_rollouts=40))
+    """The closed-loop evaluation on pretraining tasks (the same initial states for every method)."""
+    reference: str = "bc"
+    """The method every variant is compared with."""
+    target_ratio: float = 0.9
+    """A variant "reaches BC" when its pooled success is at least this fraction of BC's."""
+    bootstrap: int = 2000
+    """Bootstrap resamples (seeds with replacement, then rollouts within each seed and task)."""
+    report_only: bool = False
+    """Train and evaluate nothing: aggregate the cells that exist (the missing ones are listed)."""
+    log_backend: str = "none"
+    """Logger of every pretraining run: "wandb" (offline), "csv" or "none"."""
+
+    def __post_init__(self):
+        self.tasks, self.seeds, self.variants, self.methods = (list(self.tasks), [int(s) for s in self.seeds],
+                                                                list(self.variants), list(self.methods))
+        if not self.tasks or not self.seeds or not self.variants:
+            raise ValueError("tasks, seeds and variants must not be empty")
+        if self.train_demos < 1 or self.val_demos < 0 or self.train_demos + self.val_demos > self.demos_per_task:
+            raise ValueError(f"need 1 <= train_demos and train_demos + val_demos <= demos_per_task, got "
+                             f"{self.train_demos} + {self.val_demos} > {self.demos_per_task}")
+        names = [parse_variant(v, self.base)[0] for v in self.variants]
+        if len(set(names)) != len(names):
+            raise ValueError(f"variant names must be unique, got {names}")
+        unknown = sorted(set(self.methods) - set(names) - {"bc"})
+        if unknown:
+            raise ValueError(f"methods {unknown} are neither 'bc' nor a variant ({names})")
+        if self.reference not in {"bc", *names}:
+            raise ValueError(f"reference must be 'bc' or a variant name, got {self.reference!r}")
+        if not self.acting.tasks:
+            raise ValueError("acting.tasks is empty: name the pretraining tasks to roll out (e.g. robosuite/Lift)")
+        missing = sorted(set(self.acting.tasks) - set(self.tasks))
+        if missing:
+            raise ValueError(f"acting.tasks {missing} are not pretraining tasks ({self.tasks})")
+        if self.log_backend not in ("wandb", "csv", "none"):
+            raise ValueError(f"log_backend must be 'wandb', 'csv' or 'none', got {self.log_backend!r}")
+        if not 0 < self.target_ratio <= 1:
+            raise ValueError(f"target_ratio must be in (0, 1], got {self.target_ratio}")
+
+
+def _cpu_base(num_tasks: int) -> Variant:
+    return Variant(model=_cpu_model(num_tasks=num_tasks, object_state_dim=23),
+                   pretrain=OptimConfig(epochs=150, lr=2e-3, checkpoint_every=50, grad_clip=1.0, num_threads=1))
+
+
+#: the ablation of docs/results-skills.md ("Acting in distribution"): each changes one thing of the base, except
+#: where it combines the ones that helped
+CPU_VARIANTS = [
+    "raw: model.normalize_inputs=false",
+    "default:",
+    "markov3: model.markov_dim=3",
+    "markov9: model.markov_dim=9",
+    "lstm: model.subpolicy=lstm",
+    "z4: model.param_dim=4",
+    "sets3: model.n_param_sets=3",
+    "k10: model.num_skills=10",
+    "sampled: deterministic=false",
+    "markov3_e300: model.markov_dim=3, pretrain.epochs=300",
+    "nomemory: model.prior_memory=false",
+]
+
+
+def cpu() -> SkillsActingConfig:
+    """The ablation on the cpu preset's pretraining data (the suite's 8 tasks, 10 training + 2 validation demos
+    each, state features), 150 pretraining epochs, 3 seeds, 40 rollouts on Lift and on PickPlaceCan per method and
+    seed; BC with the pipeline's cpu sizes as the reference."""
+    train = _suite_train()
+    base = _cpu_base(len(train))
+    return SkillsActingConfig(
+        tasks=train, base=base, variants=list(CPU_VARIANTS), bc_model=BCModelConfig.like(base.model),
+        bc_pretrain=copy.deepcopy(base.pretrain),
+        acting=ActingConfig(tasks=["robosuite/Lift", "robosuite/PickPlaceCan"], num_rollouts=40))
+
+
+def smoke() -> SkillsActingConfig:
+    """Seconds: Lift and Stack, 3 demos each (2 train + 1 validation), tiny models, 2 epochs, one seed, 2 variants,
+    1 rollout of at most 8 steps on Lift."""
+    model = _smoke_model(num_tasks=2)
+    base = Variant(model=model, pretrain=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=2, num_threads=1))
+    return SkillsActingConfig(
+        run_dir="runs/smoke/skills-acting", tasks=["robosuite/Lift", "robosuite/Stack"], demos_per_task=3,
+        train_demos=2, val_demos=1, batch_size=2, collect_horizon=200, base=base,
+        variants=["default:", "markov3: model.markov_dim=3"], bc_model=BCModelConfig.like(model),
+        bc_pretrain=copy.deepcopy(base.pretrain), seeds=[95],
+        acting=ActingConfig(tasks=["robosuite/Lift"], num_rollouts=1, max_steps=8), bootstrap=100)
+
+
+PRESETS = {"smoke": smoke, "cpu": cpu}
+
+
+# ----------------------------------------------------------------------------- cells
+def _atomic_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(json_safe(obj), indent=1))
+    os.replace(tmp, path)
+
+
+def _demos(cfg: SkillsActingConfig) -> Path:
+    if cfg.demos:
+        return Path(cfg.demos)
+    from torchrl_skills.envs.collect import collect_dataset
+
+    root = Path(cfg.run_dir) / "demos"
+    if not cfg.report_only:
+        log.info("skills-acting: collecting %d demos of each of %d tasks into %s", cfg.demos_per_task, len(cfg.tasks), root)
+        collect_dataset(root, cfg.tasks, cfg.demos_per_task, cameras=(), seed=cfg.collect_seed,
+                        horizon=cfg.collect_horizon, resume=True)
+    return root
+
+
+def _run_cell(cfg: SkillsActingConfig, method: str, variant: Variant | None, seed: int, demos: Path) -> dict:
+    """Pretrain one method with one seed, then measure it as a policy."""
+    from torchrl_skills.data import DemoDataset
+    from torchrl_skills.envs.registry import dataset_task_name
+    from torchrl_skills.evaluation.acting import bc_acting_diagnostics
+    from torchrl_skills.recipes import finetune_skills, pretrain_skills, train_bc
+    from torchrl_skills.utils.training import (acting_report, acting_tasks, closed_loop_success, open_demos,
+                                               open_validation_demos)
+
+    start = time.time()
+    names = {t["name"] for t in DemoDataset.open(demos).metadata["tasks"]}
+    tasks = [dataset_task_name(t, names) or t for t in cfg.tasks]
+    data = DataConfig(root=str(demos), tasks=tasks, num_demos=cfg.train_demos, val_demos=cfg.val_demos,
+                      batch_size=cfg.batch_size)
+    run_dir = Path(cfg.run_dir) / method / f"seed{seed}"
+    logcfg = LogConfig(run_dir=str(run_dir), backend=cfg.log_backend)
+    acting = copy.deepcopy(cfg.acting)
+    if method == "bc":
+        tc = train_bc.TrainBCConfig(stage="pretrain", data=data, model=copy.deepcopy(cfg.bc_model),
+                                    optim=dataclasses.replace(cfg.bc_pretrain, seed=seed), log=logcfg)
+        train_bc.main(tc)
+        actor, _ = train_bc.load_bc_model(run_dir)
+        ds, val = open_demos(data), open_validation_demos(data)
+        report = {"teacher_forced": {"bc": bc_acting_diagnostics(
+            actor, (val if val is not None else ds).episode_loader(8, shuffle=False),
+            arm_dim=cfg.bc_model.arm_dim, gripper=cfg.bc_model.gripper)}}
+        tasks, evs = acting_tasks(acting, ds, task_ids=bool(cfg.bc_model.num_tasks))
+        actor.eval()
+        report["closed_loop"] = {"bc": closed_loop_success(lambda: actor, tasks, evs)}
+    else:
+        pc = pretrain_skills.PretrainSkillsConfig(
+            data=data, model=copy.deepcopy(variant.model), loss=copy.deepcopy(variant.loss),
+            optim=dataclasses.replace(variant.pretrain, seed=seed), log=logcfg, segmentation_demos=0,
+            acting=ActingConfig(tasks=[]))
+        out = pretrain_skills.main(pc)
+        model, _ = finetune_skills.load_skill_model(run_dir)
+        acting.deterministic = variant.deterministic
+        report = acting_report(model, acting, open_demos(data), open_validation_demos(data), label=method)
+        report["mechanism"] = out["segments"].get("mechanism", {})
+        report["vs_phases"] = {k: v for k, v in out["segments"].get("vs_phases", {}).items()
+                               if isinstance(v, (int, float))}
+    history = _history(run_dir)
+    report.update(method=method, seed=seed, wall_time_s=round(time.time() - start, 1), val_loss=history)
+    return report
+
+
+def _history(run_dir: Path) -> list:
+    """(epoch, train loss, validation loss) of the run's last checkpoint."""
+    import torch
+
+    from torchrl_skills.utils.checkpoint import latest_checkpoint
+
+    last = latest_checkpoint(run_dir / "checkpoints")
+    if last is None:
+        return []
+    hist = torch.load(last, map_location="cpu", weights_only=False).get("history", [])
+    return [[h["epoch"], h.get("loss"), h.get("val_loss")] for h in hist]
+
+
+# ----------------------------------------------------------------------------- aggregation
+CSV_COLUMNS = ("method", "seed", "task", "successes", "rollouts", "success", "ci_low", "ci_high", "max_steps",
+               "mean_length", "arm_mse", "gripper_agreement", "c_saturated", "action_segment_std",
+               "demo_action_segment_std", "final_val_loss")
+
+
+def _rows(cells: list[dict]) -> list[dict]:
+    rows = []
+    for c in cells:
+        m = c["method"]
+        tf = c["teacher_forced"][m]
+        # the acting path: the prior (π^K, π^Z) for skills, the policy itself for BC
+        arm = tf.get("prior_arm_mse", tf.get("arm_mse"))
+        grip = tf.get("prior_gripper_agreement", tf.get("gripper_agreement"))
+        val = c.get("val_loss") or [[None, None, None]]
+        for task, r in c["closed_loop"][m]["tasks"].items():
+            rows.append({"method": m, "seed": c["seed"], "task": task, "successes": r["successes"],
+                         "rollouts": r["rollouts"], "success": r["success"], "ci_low": r["ci"][0], "ci_high": r["ci"][1],
+                         "max_steps": r["max_steps"], "mean_length": r["mean_length"], "arm_mse": arm,
+                         "gripper_agreement": grip, "c_saturated": tf.get("c_saturated"),
+                         "action_segment_std": tf.get("prior_action_segment_std"),
+                         "demo_action_segment_std": tf.get("demo_action_segment_std"), "final_val_loss": val[-1][2]})
+    return rows
+
+
+def summarize(rows: list[dict], *, reference: str = "bc", n_boot: int = 2000, seed: int = 0) -> dict:
+    """Per method: successes pooled over seeds per task and over tasks (Wilson 95 %), the mean of the per-seed
+    success over tasks with a bootstrap interval over seeds (rollouts resampled within each seed and task), the
+    ratio of its pooled success to the reference's (bootstrap interval over seeds, paired by seed), and the
+    exact sign-flip test of (method − reference) over the (seed, task) cells.
+
+    Examples:
+        >>> rows = [dict(method=m, seed=s, task="t", successes=k, rollouts=10) for m, s, k in
+        ...         [("bc", 1, 8), ("bc", 2, 6), ("a", 1, 4), ("a", 2, 5)]]
+        >>> out = summarize(rows, n_boot=200)
+        >>> out["a"]["pooled"]["successes"], round(out["a"]["ratio"], 3)
+        (9, 0.643)
+    """
+    import numpy as np
+
+    from torchrl_skills.evaluation.stats import paired_test, wilson_interval
+
+    by: dict = {}
+    for r in rows:
+        by.setdefault(r["method"], {}).setdefault(int(r["seed"]), {})[r["task"]] = (int(r["successes"]), int(r["rollouts"]))
+    rng = np.random.default_rng(seed)
+
+    def replicates(method):
+        """Bootstrap replicates of the pooled success: seeds with replacement, rollouts within each cell."""
+        seeds = sorted(by[method])
+        cells = [[by[method][s][t] for t in sorted(by[method][s])] for s in seeds]
+        out = np.empty(n_boot)
+        pick = rng.integers(0, len(seeds), size=(n_boot, len(seeds)))
+        for b in range(n_boot):
+            k = n = 0
+            for i in pick[b]:
+                for succ, roll in cells[i]:
+                    k += rng.binomial(roll, succ / roll)
+                    n += roll
+            out[b] = k / n
+        return out, pick
+
+    summary = {}
+    ref_reps = None
+    for method in [reference] + [m for m in by if m != reference]:
+        if method not in by:
+            continue
+        cells = by[method]
+        tasks = sorted({t for s in cells.values() for t in s})
+        per_task = {}
+        for t in tasks:
+            k = sum(cells[s][t][0] for s in cells if t in cells[s])
+            n = sum(cells[s][t][1] for s in cells if t in cells[s])
+            per_task[t] = {"successes": k, "rollouts": n, "success": k / n, "ci": list(wilson_interval(k, n))}
+        k = sum(v["successes"] for v in per_task.values())
+        n = sum(v["rollouts"] for v in per_task.values())
+        per_seed = {s: sum(c[0] for c in cells[s].values()) / sum(c[1] for c in cells[s].values()) for s in cells}
+        reps, _ = replicates(method)
+        entry = {"per_task": per_task, "pooled": {"successes": k, "rollouts": n, "success": k / n,
+                                                  "ci": list(wilson_interval(k, n))},
+                 "per_seed": per_seed, "seed_bootstrap_ci": [float(np.quantile(reps, 0.025)), float(np.quantile(reps, 0.975))],
+                 "seeds": len(cells)}
+        if method == reference:
+            ref_reps = reps
+        elif reference in by:
+            ref = summary[reference]["pooled"]["success"]
+            entry["ratio"] = (k / n) / ref if ref else math.nan
+            ratio_reps = reps / np.where(ref_reps > 0, ref_reps, np.nan)
+            finite = ratio_reps[np.isfinite(ratio_reps)]
+            entry["ratio_ci"] = ([float(np.quantile(finite, 0.025)), float(np.quantile(finite, 0.975))]
+                                 if finite.size else [math.nan, math.nan])
+            shared = sorted((s, t) for s in cells for t in cells[s] if s in by[reference] and t in by[reference][s])
+            if shared:
+                a = [cells[s][t][0] / cells[s][t][1] for s, t in shared]
+                b = [by[reference][s][t][0] / by[reference][s][t][1] for s, t in shared]
+                pt = paired_test(a, b, method="permutation")
+                entry["paired"] = {"n_pairs": pt["n_pairs"], "mean_diff": pt["mean_diff"], "p": pt["p_value"]}
+        summary[method] = entry
+    return summary
+
+
+def _mean(values):
+    vals = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    return sum(vals) / len(vals) if vals else math.nan
+
+
+def format_table(summary: dict, rows: list[dict], *, reference: str = "bc", target: float = 0.9,
+                 markdown: bool = False) -> str:
+    """The ablation table: per task and pooled success (Wilson 95 %), the seeds' bootstrap interval, the ratio to
+    the reference, the paired test and the teacher-forced scores of the acting path (means over seeds)."""
+    tasks = sorted({r["task"] for r in rows})
+    head = (["method"] + [t.rsplit("/", 1)[-1] for t in tasks]
+            + ["pooled [Wilson 95%]", "seeds' 95% CI", f"/ {reference} [95% CI]", "paired p", "arm MSE", "gripper",
+               "|c|>0.99", "action spread"])
+    lines = [head]
+    for m, s in summary.items():
+        mr = [r for r in rows if r["method"] == m]
+        p = s["pooled"]
+        ratio = (f"{s['ratio']:.2f} [{s['ratio_ci'][0]:.2f}, {s['ratio_ci'][1]:.2f}]"
+                 if "ratio" in s and not math.isnan(s["ratio"]) else ("1" if m == reference else "n/a"))
+        spread = _mean(r["action_segment_std"] for r in mr)
+        demo = _mean(r["demo_action_segment_std"] for r in mr)
+        lines.append(
+            [m] + [f"{s['per_task'][t]['successes']}/{s['per_task'][t]['rollouts']} [{s['per_task'][t]['ci'][0]:.2f}, "
+                   f"{s['per_task'][t]['ci'][1]:.2f}]" if t in s["per_task"] else "-" for t in tasks]
+            + [f"{p['success']:.2f} [{p['ci'][0]:.2f}, {p['ci'][1]:.2f}]",
+               f"[{s['seed_bootstrap_ci'][0]:.2f}, {s['seed_bootstrap_ci'][1]:.2f}]", ratio,
+               f"{s['paired']['p']:.3f}" if "paired" in s else "-",
+               f"{_mean(r['arm_mse'] for r in mr):.4f}", f"{_mean(r['gripper_agreement'] for r in mr):.3f}",
+               "-" if math.isnan(_mean(r["c_saturated"] for r in mr)) else f"{_mean(r['c_saturated'] for r in mr):.2f}",
+               "-" if math.isnan(spread) else f"{spread:.3f} / {demo:.3f}"])
+    if markdown:
+        out = ["| " + " | ".join(lines[0]) + " |", "|" + "---|" * len(lines[0])]
+        out += ["| " + " | ".join(r) + " |" for r in lines[1:]]
+        text = "\n".join(out)
+    else:
+        widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
+        text = "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in lines)
+    reached = [m for m, s in summary.items() if m != reference and s.get("ratio", 0) >= target]
+    text += (f"\n\nReaching >= {target:g} x {reference}'s pooled success: {', '.join(reached) if reached else 'none'}. "
+             "arm MSE and gripper agreement: teacher-forced on the validation demos along the acting path (π^K's "
+             "skill and π^Z's mean z for skills); action spread: π^A's arm action std within q's segments / the "
+             "demos' own.")
+    return text
+
+
+def plot(summary: dict, path: Path, *, reference: str = "bc") -> Path:
+    """Bars of the success per task and pooled, with Wilson 95 % intervals, one group per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = list(summary)
+    tasks = sorted({t for s in summary.values() for t in s["per_task"]}) + ["pooled"]
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(methods) * len(tasks) / 2 + 2), 3.6))
+    width = 0.8 / len(tasks)
+    for j, t in enumerate(tasks):
+        xs, ys, lo, hi = [], [], [], []
+        for i, m in enumerate(methods):
+            e = summary[m]["pooled"] if t == "pooled" else summary[m]["per_task"].get(t)
+            if e is None:
+                continue
+            xs.append(i + (j - (len(tasks) - 1) / 2) * width)
+            ys.append(e["success"])
+            lo.append(e["success"] - e["ci"][0])
+            hi.append(e["ci"][1] - e["success"])
+        ax.bar(xs, ys, width, yerr=[lo, hi], capsize=2, label=t.rsplit("/", 1)[-1])
+    if reference in summary:
+        ax.axhline(0.9 * summary[reference]["pooled"]["success"], color="k", ls="--", lw=0.8,
+                   label=f"0.9 x {reference} pooled")
+    ax.set_xticks(range(len(methods)), methods, rotation=30, ha="right")
+    ax.set_ylabel("success (Wilson 95%)")
+    ax.set_ylim(0, 1.05)
+    ax.set_title("Closed loop on pretraining tasks (in distribution)")
+    ax.legend(fontsize=7, ncol=len(tasks) + 1, loc="upper right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def main(cfg: SkillsActingConfig) -> dict:
+    """Run the missing cells, then write the tables and the figure; returns the summary per method."""
+    from torchrl_skills.utils.run import progress
+
+    start = time.time()
+    run = Path(cfg.run_dir)
+    save_config(cfg, run / "config.json")
+    demos = _demos(cfg)
+    variants = dict(parse_variant(v, cfg.base) for v in cfg.variants)
+    methods = cfg.methods or ["bc"] + list(variants)
+    cells_dir = run / "cells"
+    todo = [(m, s) for s in cfg.seeds for m in methods]
+    missing = []
+    bar = progress(todo, desc="skills-acting cells", leave=False)
+    for i, (method, seed) in enumerate(bar):
+        path = cells_dir / f"{method}__seed{seed}.json"
+        if path.is_file():
+            continue
+        if cfg.report_only:
+            missing.append(path.stem)
+            continue
+        t0 = time.time()
+        cell = _run_cell(cfg, method, variants.get(method), seed, demos)
+        _atomic_json(path, cell)
+        res = cell["closed_loop"][method]["pooled"]
+        log.info("skills-acting cell %d/%d %s seed %d: %d/%d in distribution (%.0f s)", i + 1, len(todo), method, seed,
+                 res["successes"], res["rollouts"], time.time() - t0)
+    cells = [json.loads(p.read_text()) for p in sorted(cells_dir.glob("*.json"))] if cells_dir.is_dir() else []
+    known = {"bc", *variants}
+    cells = [c for c in cells if c["method"] in known and int(c["seed"]) in cfg.seeds]
+    rows = _rows(cells)
+    summary = summarize(rows, reference=cfg.reference, n_boot=cfg.bootstrap) if rows else {}
+    out = {"summary": summary, "missing_cells": missing, "outputs": {}}
+    if rows:
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in CSV_COLUMNS})
+        tmp = run / ".acting.csv.tmp"
+        tmp.write_text(buf.getvalue())
+        os.replace(tmp, run / "acting.csv")
+        text = format_table(summary, rows, reference=cfg.reference, target=cfg.target_ratio)
+        md = ["# skills-acting: closed loop on the pretraining tasks", "",
+              f"Tasks rolled out: {', '.join(cfg.acting.tasks)}; {cfg.acting.num_rollouts} rollouts per task and "
+              f"seed; seeds {cfg.seeds}; demos `{demos}` ({cfg.train_demos} training + {cfg.val_demos} validation per "
+              "task).", "",
+              format_table(summary, rows, reference=cfg.reference, target=cfg.target_ratio, markdown=True), ""]
+        variants_md = [f"- `{name}`: {spec.partition(':')[2].strip() or '(the base)'}"
+                       for name, spec in ((parse_variant(v, cfg.base)[0], v) for v in cfg.variants)]
+        md += ["Variants (overrides of the base):", ""] + variants_md + [""]
+        if missing:
+            md += [f"**Partial**: {len(missing)} cells missing: {', '.join(missing)}.", ""]
+        tmp = run / ".acting.md.tmp"
+        tmp.write_text("\n".join(md))
+        os.replace(tmp, run / "acting.md")
+        plot(summary, run / "acting.png", reference=cfg.reference)
+        log.info("skills-acting:\n%s", text)
+        out["table"] = text
+        out["outputs"] = {n: str(run / n) for n in ("acting.csv", "acting.md", "acting.png")}
+    if missing:
+        log.info("skills-acting: %d cells missing: %s", len(missing), ", ".join(missing))
+    out["wall_time_s"] = round(time.time() - start, 1)
+    return out
