@@ -29,7 +29,7 @@ from torchrl_skills.recipes.pretrain_skills import _check_task_ids
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint,
+    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, model_config_from,
     open_demos, results_from_history, start_run, validation_loader,
 )
 
@@ -120,7 +120,7 @@ def load_prise_model(path, epoch: int = 0, device="cpu"):
     """
     from torchrl_skills.modules.prise import CodeTokenizer, PriseModelConfig, make_prise_model
 
-    model, payload = load_model_checkpoint(path, "prise", lambda c: make_prise_model(PriseModelConfig(**c)), epoch=epoch,
+    model, payload = load_model_checkpoint(path, "prise", lambda c: make_prise_model(model_config_from(PriseModelConfig, c)), epoch=epoch,
                                            device=device, recipe="pretrain-prise")
     run_dir = Path(payload["path"]).parent.parent
     if model.token_policy is not None:

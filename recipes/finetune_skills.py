@@ -26,7 +26,7 @@ from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _check_task_
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint,
+    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, model_config_from,
     open_demos, results_from_history, start_run, validation_loader,
 )
 
@@ -83,7 +83,7 @@ def load_skill_model(path, epoch: int = 0, device="cpu"):
     """Rebuild the skill model of a pretrain-skills checkpoint (its config is stored inside); returns (model, payload)."""
     from torchrl_skills.modules.skills import SkillModelConfig, make_skill_model
 
-    return load_model_checkpoint(path, "skills", lambda c: make_skill_model(SkillModelConfig(**c)), epoch=epoch,
+    return load_model_checkpoint(path, "skills", lambda c: make_skill_model(model_config_from(SkillModelConfig, c)), epoch=epoch,
                                  device=device, recipe="pretrain-skills")
 
 

@@ -45,11 +45,13 @@ class PriseLossConfig:
     """Weight of the dynamics term."""
     vq_weight: float = 1.0
     """Weight of the VQ term."""
+    codebook_weight: float = 1.0
+    """Weight of the codebook term inside the VQ term (VQ-VAE: 1; PRISE's code: 0.25 with beta=1)."""
 
     def __post_init__(self):
         if self.horizon < 0:
             raise ValueError(f"loss.horizon must be >= 0, got {self.horizon}")
-        for name in ("beta", "decoder_weight", "dynamics_weight", "vq_weight"):
+        for name in ("beta", "decoder_weight", "dynamics_weight", "vq_weight", "codebook_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"loss.{name} must be >= 0, got {getattr(self, name)}")
 

@@ -121,13 +121,13 @@ class PretrainSkillsConfig:
 
 
 def smoke() -> PretrainSkillsConfig:
-    """Seconds: a tiny model, 2 epochs (tests point data.root at a synthetic dataset)."""
+    """Seconds: a tiny model, 2 epochs (tests point data.root at a synthetic dataset); teacher-forced acting scores
+    only (acting.tasks=[robosuite/Lift] adds the closed loop on the smoke demos' task)."""
     model = _smoke_model(num_tasks=4)
     return PretrainSkillsConfig(
         data=DataConfig(root="runs/smoke/demos", batch_size=2), model=model,
         optim=OptimConfig(epochs=2, lr=1e-3, checkpoint_every=1),
         log=LogConfig(run_dir="runs/smoke/pretrain-skills", backend="none"), segmentation_demos=2,
-        acting=ActingConfig(tasks=["robosuite/Lift"], num_rollouts=1, max_steps=10),
     )
 
 

@@ -477,8 +477,11 @@ def _dataset_name(task: str, names: set[str]) -> str:
 
 
 # ----------------------------------------------------------------------------- stages 2-4
-def _eval_cfg(cfg: SkillsPipelineConfig, task: str, dataset_task: str = "") -> EvalConfig:
+def _eval_cfg(cfg: SkillsPipelineConfig, task: str, dataset_task: str = "", ds=None) -> EvalConfig:
+    """The evaluation of one held-out task: max_steps capped by the task's horizon and, with ``ds`` (the demos) and
+    ``eval.step_margin``, by that many times the task's longest demo."""
     from torchrl_skills.envs.registry import get_task
+    from torchrl_skills.utils.training import demo_step_cap
 
     spec = get_task(task)
     ev = copy.deepcopy(cfg.eval)
@@ -488,6 +491,8 @@ def _eval_cfg(cfg: SkillsPipelineConfig, task: str, dataset_task: str = "") -> E
     ev.image_size = cfg.collect.image_size
     ev.object_state_dim = 23 if cfg.collect.object_state_layout == "raw" else 0
     ev.max_steps = min(ev.max_steps, spec.horizon)
+    if ds is not None and ev.step_margin:
+        ev.max_steps = demo_step_cap(ds, ev.dataset_task, ev.step_margin, ev.max_steps)
     return ev
 
 
@@ -605,7 +610,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     missing = []
     for i, (seed, task, method, pt) in enumerate(cells):
         pseed = seed if cfg.pretrain_per_seed else pre_seeds[0]
-        ev = _eval_cfg(cfg, task, _dataset_name(task, names))
+        ev = _eval_cfg(cfg, task, _dataset_name(task, names), ds_all)
         label = _label(method, pt, pts)
         cell_dir = run / "finetune" / method / _short(task) / (f"pt{pt}" if method != "bc_untrained" else "") / f"seed{seed}"
         if cfg.report_only:

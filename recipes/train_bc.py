@@ -25,7 +25,7 @@ from torchrl_skills.recipes.pretrain_skills import _check_task_ids, paper_optim
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
 from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, open_demos,
+    DataConfig, EvalConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, model_config_from, open_demos,
     results_from_history, start_run, validation_loader,
 )
 
@@ -146,7 +146,7 @@ PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper, "libero90": libero90, "li
 
 def load_bc_model(path, epoch: int = 0, device="cpu"):
     """Rebuild the BC actor of a train-bc checkpoint; returns (actor, payload)."""
-    return load_model_checkpoint(path, "bc", lambda c: make_bc_model(BCModelConfig(**c)), epoch=epoch, device=device,
+    return load_model_checkpoint(path, "bc", lambda c: make_bc_model(model_config_from(BCModelConfig, c)), epoch=epoch, device=device,
                                  recipe="train-bc")
 
 
@@ -161,7 +161,7 @@ def main(cfg: TrainBCConfig) -> dict:
     payload: dict = {}
     if cfg.init_from:
         actor, payload = load_bc_model(cfg.init_from, cfg.init_epoch, cfg.optim.device)
-        model_cfg = BCModelConfig(**payload["model_config"])
+        model_cfg = model_config_from(BCModelConfig, payload["model_config"])
     else:
         model_cfg = cfg.model
         actor = make_bc_model(model_cfg).to(cfg.optim.device)

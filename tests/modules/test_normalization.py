@@ -175,4 +175,4 @@ def test_checkpoints_from_before_normalisation_still_load(tmp_path):
     torch.save(payload, out["checkpoint"])
     model, loaded = finetune_skills.load_skill_model(tmp_path / "run")
     assert model.pi_a.net.state_norm is None and model.encoder.state_norm is None
-    assert loaded["model_config"]["normalize_inputs"] is False
+    assert model.config.normalize_inputs is False

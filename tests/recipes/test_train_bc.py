@@ -42,4 +42,5 @@ def test_errors(tmp_path):
     write_demos(tmp_path / "demos")
     (tmp_path / "skills").mkdir()
     with pytest.raises(FileNotFoundError):
-        B.main(_cfg(tmp_path, stage="finetune", init_from=str(tmp_path / "skills"), **{"data.tasks": ["Lift"]}))
+        B.main(_cfg(tmp_path, stage="finetune", init_from=str(tmp_path / "skills"),
+                    **{"data.tasks": ["Lift"], "log.run_dir": str(tmp_path / "refused")}))

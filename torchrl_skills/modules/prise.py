@@ -42,11 +42,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential
 from torch import distributions as D, nn
@@ -92,12 +94,22 @@ PRISE_CODE_BUFFER = (keys.RECURRENT_STATE, "prise_codes")
 
 # ============================================================================ networks (tensors in, tensors out)
 class VectorQuantizer(nn.Module):
-    """Nearest-code vector quantiser with a straight-through gradient (VQ-VAE).
+    """Nearest-code vector quantiser with a straight-through gradient (VQ-VAE), with the usual stabilisers as options.
 
     ``forward(u)`` returns ``(u_q, index, e)``: ``e`` = the nearest codebook vector (gradient to the codebook only),
     ``u_q = u + sg[e - u]`` (value ``e``, gradient passed straight to ``u``). :meth:`losses` gives the per-vector
-    codebook term ``mean_d (sg[u] − e)²`` and commitment term ``mean_d (u − sg[e])²``; the loss weights the latter
-    by β (0.25 in PRISE).
+    codebook term ``mean_d (sg[u] − e)²`` and commitment term ``mean_d (u − sg[e])²``; the loss weights them.
+
+    Options (all off by default, as PRISE's quantiser):
+
+    * ``normalize``: ``u`` and the codes are l2-normalised (times ``sqrt(dim)``, so a unit-variance vector keeps its
+      scale) before the nearest-code search and in what the codes feed on: the quantisation error cannot grow
+      with the scale of ``u``, which is what a diverging codebook does.
+    * ``ema_decay`` > 0: the codebook is the exponential moving average of the vectors assigned to each code
+      (VQ-VAE-2's update, in training mode, within :meth:`forward`) instead of a gradient step; the codebook term
+      then has no gradient to give.
+    * ``restart_dead`` > 0: in training mode, a code whose EMA usage falls below ``restart_dead`` x the mean usage
+      is moved onto a random vector of the batch (dead-code restart).
 
     Args:
         num_codes (int): C, the codebook size (PRISE: 10).
@@ -110,37 +122,82 @@ class VectorQuantizer(nn.Module):
         (torch.Size([2, 5, 3]), torch.Size([2, 5]), torch.int64)
         >>> [t.shape for t in vq.losses(torch.randn(2, 5, 3), e)]
         [torch.Size([2, 5]), torch.Size([2, 5])]
+        >>> VectorQuantizer(4, 3, normalize=True, ema_decay=0.99, restart_dead=0.01)(torch.randn(6, 3))[0].shape
+        torch.Size([6, 3])
     """
 
-    def __init__(self, num_codes: int, dim: int) -> None:
+    def __init__(self, num_codes: int, dim: int, *, normalize: bool = False, ema_decay: float = 0.0,
+                 restart_dead: float = 0.0) -> None:
         super().__init__()
         if num_codes < 1 or dim < 1:
             raise ValueError(f"VectorQuantizer: num_codes and dim must be >= 1, got {num_codes}, {dim}")
+        if not 0.0 <= ema_decay < 1.0 or not 0.0 <= restart_dead < 1.0:
+            raise ValueError(f"VectorQuantizer: ema_decay and restart_dead must be in [0, 1), got {ema_decay}, "
+                             f"{restart_dead}")
         self.num_codes, self.dim = int(num_codes), int(dim)
+        self.normalize, self.ema_decay, self.restart_dead = bool(normalize), float(ema_decay), float(restart_dead)
         self.codebook = nn.Embedding(self.num_codes, self.dim)
         nn.init.uniform_(self.codebook.weight, -1.0 / self.num_codes, 1.0 / self.num_codes)
+        if self.ema_decay > 0 or self.restart_dead > 0:
+            self.register_buffer("ema_count", torch.full((self.num_codes,), 1.0 / self.num_codes))
+            self.register_buffer("ema_sum", self.codebook.weight.detach().clone() / self.num_codes)
+        if self.ema_decay > 0:
+            self.codebook.weight.requires_grad_(False)
+
+    def _unit(self, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(x, dim=-1) * math.sqrt(self.dim) if self.normalize else x
 
     def nearest(self, u: torch.Tensor) -> torch.Tensor:
         """Index of the nearest code (squared Euclidean distance) of each vector ``[..., dim]``."""
         if u.shape[-1] != self.dim:
             raise ValueError(f"VectorQuantizer: expected vectors [..., {self.dim}], got {tuple(u.shape)}")
-        w = self.codebook.weight
+        u, w = self._unit(u), self._unit(self.codebook.weight)
         d = u.pow(2).sum(-1, keepdim=True) - 2 * u @ w.t() + w.pow(2).sum(-1)
         return d.argmin(-1)
 
     def embed(self, index: torch.Tensor) -> torch.Tensor:
-        """Codebook vectors of ``index``."""
-        return self.codebook(index.long())
+        """Codebook vectors of ``index`` (normalised with ``normalize``)."""
+        return self._unit(self.codebook(index.long()))
 
-    def forward(self, u: torch.Tensor):
+    @torch.no_grad()
+    def _update(self, u: torch.Tensor, index: torch.Tensor) -> None:
+        """EMA codebook update and dead-code restart from the batch's vectors ``u [N, dim]`` and codes ``[N]``."""
+        onehot = F.one_hot(index, self.num_codes).to(u.dtype)
+        count, total = onehot.sum(0), onehot.t() @ u
+        d = self.ema_decay if self.ema_decay > 0 else 0.99
+        self.ema_count.mul_(d).add_(count, alpha=1 - d)
+        self.ema_sum.mul_(d).add_(total, alpha=1 - d)
+        if self.ema_decay > 0:
+            n = self.ema_count.sum()
+            smoothed = (self.ema_count + 1e-5) / (n + self.num_codes * 1e-5) * n  # Laplace smoothing (VQ-VAE-2)
+            self.codebook.weight.copy_(self.ema_sum / smoothed.unsqueeze(-1))
+        if self.restart_dead > 0 and u.shape[0]:
+            dead = self.ema_count < self.restart_dead * self.ema_count.mean()
+            if dead.any():
+                pick = torch.randint(0, u.shape[0], (int(dead.sum()),), device=u.device)
+                self.codebook.weight[dead] = u[pick]
+                self.ema_sum[dead] = u[pick] * self.ema_count.mean()
+                self.ema_count[dead] = self.ema_count.mean()
+
+    def forward(self, u: torch.Tensor, mask: torch.Tensor | None = None):
+        """``(u_q, index, e)``; in training mode with EMA or restarts, also updates the codebook from the vectors
+        where ``mask`` (broadcast over ``u``'s leading dims) is True."""
         index = self.nearest(u.detach())
+        if self.training and (self.ema_decay > 0 or self.restart_dead > 0):
+            flat_u, flat_i = self._unit(u.detach()).reshape(-1, self.dim), index.reshape(-1)
+            if mask is not None:
+                keep = mask.reshape(-1).bool()
+                flat_u, flat_i = flat_u[keep], flat_i[keep]
+            self._update(flat_u, flat_i)
         e = self.embed(index)
+        u = self._unit(u)
         u_q = u + (e - u).detach()
         return u_q, index, e
 
-    @staticmethod
-    def losses(u: torch.Tensor, e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(codebook, commitment)`` per vector: ``mean_d (sg[u] − e)²`` and ``mean_d (u − sg[e])²``."""
+    def losses(self, u: torch.Tensor, e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(codebook, commitment)`` per vector: ``mean_d (sg[u] − e)²`` and ``mean_d (u − sg[e])²``, with ``u``
+        normalised as the codes are."""
+        u = self._unit(u)
         return (u.detach() - e).pow(2).mean(-1), (u - e.detach()).pow(2).mean(-1)
 
 
@@ -305,6 +362,12 @@ class PriseModelConfig:
     normalize_inputs: bool = True
     """Standardise the proprio and object state per dimension with statistics of the training demos (stored in the
     checkpoint, kept when finetuning), as the skill model and BC do."""
+    vq_normalize: bool = False
+    """l2-normalise the pre-quantisation vectors and the codes (see VectorQuantizer)."""
+    vq_ema_decay: float = 0.0
+    """> 0: EMA codebook updates with this decay instead of gradient steps (VQ-VAE-2; 0 = PRISE's gradient codebook)."""
+    vq_restart_dead: float = 0.0
+    """> 0: restart codes whose EMA usage falls below this fraction of the mean usage (0 = never)."""
     vocab_size: int = 0
     """V, the BPE vocabulary of the token policy (0 = no token policy yet; set by PriseModel.add_token_policy)."""
     max_token_length: int = 0
@@ -357,7 +420,8 @@ class PriseModel(nn.Module):
             num_heads=cfg.transformer_heads, ff_dim=cfg.transformer_ff,
         )).set_keys(feature=encoder.tensor_keys.feature)
         self.action_encoder = ActionEncoder(D_, cfg.action_dim, (Hd, Hd))
-        self.quantizer = VectorQuantizer(cfg.num_codes, D_)
+        self.quantizer = VectorQuantizer(cfg.num_codes, D_, normalize=cfg.vq_normalize, ema_decay=cfg.vq_ema_decay,
+                                         restart_dead=cfg.vq_restart_dead)
         self.decoder = CodeDecoder(D_, hidden=cfg.decoder_hidden, arm_dim=cfg.arm_dim, n_components=cfg.n_components,
                                    gripper=cfg.gripper, min_scale=cfg.min_scale)
         self.transition = make_mlp(D_, D_, (Hd, Hd))

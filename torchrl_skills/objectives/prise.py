@@ -42,6 +42,7 @@ Examples:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -142,7 +143,8 @@ class PriseLoss(_PriseLossBase):
 
     Keyword Args:
         horizon (int): K, steps of the latent forward model (PRISE nstep: 3).
-        beta (float): commitment weight β (0.25).
+        beta (float): commitment weight β (0.25; PRISE's code weighs the commitment by 1 and the codebook by 0.25).
+        codebook_weight (float): weight of the codebook term (1, VQ-VAE's form).
         decoder_weight (float): weight of the decoder NLL (PRISE's GMM loss coefficient: 0.01).
         dynamics_weight (float): weight of the dynamics term (1).
         vq_weight (float): weight of the VQ term (1).
@@ -151,22 +153,24 @@ class PriseLoss(_PriseLossBase):
 
     Returns (from ``forward``): ``loss_vq``, ``loss_decoder``, ``loss_dynamics`` and the detached metrics
     ``decoder_nll`` (unweighted), ``action_mse`` (decoder mode vs demo), ``codebook``, ``commitment``,
-    ``dynamics_cos`` (mean cosine of the 1-step prediction), ``code_perplexity`` and ``codes_used``.
+    ``quantization_error`` (the mean squared distance of the vectors to their codes over the vectors' variance: the
+    share of their spread the codebook leaves unexplained, scale-free), ``dynamics_cos`` (mean cosine of the 1-step
+    prediction), ``code_perplexity`` and ``codes_used``.
     """
 
     out_keys = ["loss_vq", "loss_decoder", "loss_dynamics", "decoder_nll", "action_mse", "codebook", "commitment",
-                "dynamics_cos", "code_perplexity", "codes_used"]
+                "quantization_error", "dynamics_cos", "code_perplexity", "codes_used"]
 
     def __init__(self, model: PriseModel, *, horizon: int = 3, beta: float = 0.25, decoder_weight: float = 0.01,
-                 dynamics_weight: float = 1.0, vq_weight: float = 1.0) -> None:
+                 dynamics_weight: float = 1.0, vq_weight: float = 1.0, codebook_weight: float = 1.0) -> None:
         super().__init__(model)
         if horizon < 0:
             raise ValueError(f"PriseLoss: horizon must be >= 0, got {horizon}")
         for name, value in (("beta", beta), ("decoder_weight", decoder_weight), ("dynamics_weight", dynamics_weight),
-                            ("vq_weight", vq_weight)):
-            if value < 0:
-                raise ValueError(f"PriseLoss: {name} must be >= 0, got {value}")
-        self.horizon, self.beta = int(horizon), float(beta)
+                            ("vq_weight", vq_weight), ("codebook_weight", codebook_weight)):
+            if not value >= 0 or not math.isfinite(value):
+                raise ValueError(f"PriseLoss: {name} must be finite and >= 0, got {value}")
+        self.horizon, self.beta, self.codebook_weight = int(horizon), float(beta), float(codebook_weight)
         self.decoder_weight, self.dynamics_weight, self.vq_weight = float(decoder_weight), float(dynamics_weight), float(vq_weight)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -174,9 +178,9 @@ class PriseLoss(_PriseLossBase):
         td, action, mask = self._inputs(tensordict)
         z = m.latents(td)
         u = m.action_encoder(z, action)
-        u_q, index, e = m.quantizer(u)
+        u_q, index, e = m.quantizer(u, mask)
         codebook, commitment = m.quantizer.losses(u, e)
-        loss_vq = _mean(codebook + self.beta * commitment, mask)
+        loss_vq = _mean(self.codebook_weight * codebook + self.beta * commitment, mask)
 
         dist = m.decoder.dist(z, u_q)
         nll = _mean(-dist.log_prob(action), mask)
@@ -198,9 +202,13 @@ class PriseLoss(_PriseLossBase):
             counts = torch.bincount(index[mask], minlength=m.quantizer.num_codes).to(z.dtype)
             p = counts / counts.sum().clamp_min(1.0)
             perplexity = torch.exp(-(p * p.clamp_min(1e-10).log()).sum())
+            uv = m.quantizer._unit(u.detach())[mask]  # [N, D]: the vectors the codes quantise
+            spread = uv.var(0, unbiased=False).mean() if uv.shape[0] > 1 else uv.new_zeros(())
             out = {
                 "decoder_nll": nll.detach(), "action_mse": self._action_mse(dist, action, mask),
                 "codebook": _mean(codebook, mask).detach(), "commitment": _mean(commitment, mask).detach(),
+                # the share of the vectors' spread the codes leave unexplained (1: one code for everything)
+                "quantization_error": _mean(commitment.detach(), mask) / spread.clamp_min(1e-12),
                 "dynamics_cos": cos1, "code_perplexity": perplexity, "codes_used": (counts > 0).sum().to(z.dtype),
             }
         out.update(loss_vq=self.vq_weight * loss_vq, loss_decoder=self.decoder_weight * nll,

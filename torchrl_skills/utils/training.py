@@ -54,7 +54,7 @@ __all__ = [
     "validation_loader", "validation_metrics", "epoch_batches",
     "recurrent_env_transforms", "make_eval_env", "PadObservation", "evaluation_hook", "results_from_history", "epoch_lines",
     "resolve_checkpoint", "start_run", "fit_model", "load_model_checkpoint",
-    "ActingConfig", "demo_step_cap", "acting_tasks", "closed_loop_success", "acting_report", "format_acting",
+    "model_config_from", "ActingConfig", "demo_step_cap", "acting_tasks", "closed_loop_success", "acting_report", "format_acting",
 ]
 
 log = logging.getLogger(__name__)
@@ -386,9 +386,15 @@ class EvalConfig:
     """The Ray cluster to join with backend=ray ('' = start a local one)."""
     seeding: str = "hashed"
     """Rollout i's seed: 'hashed' (a hash of (seed, i)) or 'offset' (seed + i: LIBERO's init state i mod 50)."""
+    step_margin: float = 0.0
+    """Where a job knows the task's demos (skills-pipeline): cap max_steps at this x the task's longest demo
+    (a failing policy runs to the cap, so it bounds what failures cost); 0 = no cap."""
 
     def __post_init__(self):
         from torchrl_skills.evaluation.distributed import SEEDINGS
+
+        if not (self.step_margin == 0 or self.step_margin >= 1) or not math.isfinite(self.step_margin):
+            raise ValueError(f"eval.step_margin must be 0 (no cap) or >= 1, got {self.step_margin}")
 
         if self.seeding not in SEEDINGS:
             raise ValueError(f"eval.seeding must be one of {SEEDINGS}, got {self.seeding!r}")
@@ -885,6 +891,24 @@ def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, opti
     )
 
 
+#: model-config fields added after checkpoints were written, with the value that rebuilds those checkpoints' models
+#: (a checkpoint from before input normalisation holds raw-input weights and no statistics)
+LEGACY_MODEL_DEFAULTS = {"normalize_inputs": False}
+
+
+def model_config_from(cls, stored: Mapping):
+    """The ``cls`` model config of a checkpoint's stored dict; fields it lacks that :data:`LEGACY_MODEL_DEFAULTS`
+    names take their legacy values (not today's defaults), so an older checkpoint rebuilds the model it holds.
+
+    Examples:
+        >>> from torchrl_skills.modules.bc import BCModelConfig
+        >>> model_config_from(BCModelConfig, {"lstm_hidden": 8}).normalize_inputs
+        False
+    """
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{**{k: v for k, v in LEGACY_MODEL_DEFAULTS.items() if k in names}, **stored})
+
+
 def load_model_checkpoint(path: str | os.PathLike, kind: str, build_fn: Callable[[dict], torch.nn.Module], *,
                           epoch: int = 0, device: torch.device | str = "cpu", recipe: str | None = None):
     """Rebuild the model of a checkpoint written by :func:`fit_model`; returns ``(model, payload)``.
@@ -911,11 +935,7 @@ def load_model_checkpoint(path: str | os.PathLike, kind: str, build_fn: Callable
     payload = read_checkpoint(ckpt, map_location=device)
     if payload.get("kind") != kind or "model_config" not in payload:
         raise ValueError(f"{ckpt} is not a {recipe or kind} checkpoint (kind={payload.get('kind')!r})")
-    model_config = dict(payload["model_config"])
-    # checkpoints written before input normalisation existed hold raw-input weights and no statistics
-    model_config.setdefault("normalize_inputs", False)
-    payload["model_config"] = model_config
-    model = build_fn(model_config).to(device)
+    model = build_fn(payload["model_config"]).to(device)
     apply_checkpoint(payload, ckpt, {"model": model}, restore_rng=False)  # the file is read once
     return model, payload | {"path": str(ckpt)}
 
