@@ -64,6 +64,13 @@ class Variant:
     """Pretraining epochs, lr, ..."""
     deterministic: bool = True
     """Act with the mode of each distribution (False: sample k, z and the action)."""
+    action: str = ""
+    """Pin the action choice: "sample" (the reference code: π^Z's mean z, a sampled action, with
+    deterministic=true) or "mode"; "" = follow deterministic."""
+
+    def __post_init__(self):
+        if self.action not in ("", "sample", "mode"):
+            raise ValueError(f"variant action must be '', 'sample' or 'mode', got {self.action!r}")
 
 
 def parse_variant(spec: str, base: Variant) -> tuple[str, Variant]:
@@ -267,7 +274,7 @@ def _run_cell(cfg: SkillsActingConfig, method: str, variant: Variant | None, see
             acting=ActingConfig(tasks=[]))
         out = pretrain_skills.main(pc)
         model, _ = finetune_skills.load_skill_model(run_dir)
-        acting.deterministic = variant.deterministic
+        acting.deterministic, acting.skill_action = variant.deterministic, variant.action
         report = acting_report(model, acting, open_demos(data), open_validation_demos(data), label=method)
         report["mechanism"] = out["segments"].get("mechanism", {})
         report["vs_phases"] = {k: v for k, v in out["segments"].get("vs_phases", {}).items()

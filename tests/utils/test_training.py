@@ -309,3 +309,43 @@ def test_fit_validation_loss_is_the_mean_over_the_validation_batches_and_leaves_
     assert last["val_loss_mse"] == pytest.approx(last["val_loss"], rel=1e-6)
     assert last["val_bias"] == pytest.approx(float(with_val.lin.bias.detach()), rel=1e-6)
     assert with_val.training  # back in train mode
+
+
+def test_early_stop_on_the_validation_loss_stops_saves_evaluates_and_resumes(tmp_path):
+    """fit stops once the validation loss has not improved for `patience` epochs, saves and evaluates that epoch as
+    the last one, and a rerun returns it without training on; a run whose validation loss keeps falling is not
+    stopped."""
+    from tensordict import TensorDict
+
+    from torchrl_skills.utils.training import fit
+
+    class L(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(()))
+
+        def forward(self, td):
+            return TensorDict({"loss_sq": (self.w - td["x"]).pow(2).mean()}, [])
+
+    def run(target, ckpt, patience=2, epochs=30):
+        torch.manual_seed(0)
+        loss = L()
+        opt = torch.optim.SGD(loss.parameters(), lr=0.5)
+        seen = []
+        out = fit(loss, opt, lambda e: [TensorDict({"x": torch.ones(4)}, [4])], epochs=epochs, ckpt_dir=ckpt,
+                  modules={"loss": loss}, checkpoint_every=100, val_batches=[TensorDict({"x": torch.full((4,), target)}, [4])],
+                  early_stop_patience=patience, early_stop_min_delta=1e-6,
+                  on_epoch_end=lambda e, m: seen.append((e, m["last_epoch"])) or {})
+        return out, seen
+
+    # train on x = 1: w -> 1 in a few SGD steps; the validation target 1 stops improving once w is there
+    out, seen = run(1.0, tmp_path / "a")
+    stopped = out["epoch"]
+    assert out.get("early_stopped") and stopped < 30
+    assert seen[-1] == (stopped, True) and all(not last for _, last in seen[:-1])
+    assert checkpoint_path(tmp_path / "a", stopped).is_file()
+    again, seen2 = run(1.0, tmp_path / "a")
+    assert again["epoch"] == stopped and again.get("early_stopped") and seen2 == []
+    # patience 0: every epoch
+    full, _ = run(1.0, tmp_path / "b", patience=0)
+    assert full["epoch"] == 30 and not full.get("early_stopped")

@@ -132,6 +132,8 @@ def fit(
     bf16: bool = False,
     compile: bool = False,
     val_batches: Iterable[TensorDictBase] | None = None,
+    early_stop_patience: int = 0,
+    early_stop_min_delta: float = 0.0,
 ) -> dict:
     """Train for ``epochs`` epochs with checkpoints and resume; returns ``{"history", "epoch", "resumed_from", "ckpt"}``.
 
@@ -163,6 +165,11 @@ def fit(
         val_batches: validation batches (re-iterated every epoch, e.g. an unshuffled EpisodeLoader): after each
             epoch :func:`validation_metrics` computes the loss on them, logged as ``val/*`` and kept in the history
             as ``val_<name>`` (``val_loss``, ...). The training RNG stream is untouched.
+        early_stop_patience: with ``val_batches``, stop after this many epochs without a validation loss below the
+            best so far by more than ``early_stop_min_delta`` (0 = train every epoch). The stopping epoch is saved and
+            evaluated as the last one (``on_epoch_end`` sees ``metrics["last_epoch"] = True``), the checkpoint
+            records ``early_stopped``, and a rerun returns it instead of training on.
+        early_stop_min_delta: the improvement of the validation loss that counts (absolute).
 
     Raises:
         ValueError: ``epochs`` < 0 or ``checkpoint_every`` < 1.
@@ -185,6 +192,20 @@ def fit(
         start = int(state["epoch"])
         history = list(state.get("history", []))
         log.info("%s: resumed from %s (epoch %d of %d)", desc, last, start, epochs)
+        if state.get("early_stopped"):
+            log.info("%s: %s ended the run early (validation loss levelled off); nothing to train", desc, last)
+            return {"history": history, "epoch": start, "resumed_from": start, "ckpt": last, "early_stopped": True}
+    if early_stop_patience < 0 or not math.isfinite(early_stop_min_delta) or early_stop_min_delta < 0:
+        raise ValueError(f"fit: early_stop_patience must be >= 0 and early_stop_min_delta finite and >= 0, got "
+                         f"{early_stop_patience}, {early_stop_min_delta}")
+    stopping = early_stop_patience > 0 and val_batches is not None
+    best_val, since_best = math.inf, 0
+    for h in history:  # a resumed run counts from where the killed one was
+        if "val_loss" in h:
+            if h["val_loss"] < best_val - early_stop_min_delta:
+                best_val, since_best = h["val_loss"], 0
+            else:
+                since_best += 1
     rng_ranks = (state or {}).get("rng_ranks")
     if world > 1 and rng_ranks is not None and len(rng_ranks) == world:
         set_rng_state(rng_ranks[distributed.rank()])  # each rank's stream continues where the killed run left it
@@ -233,14 +254,25 @@ def fit(
             log_metrics(logger, val, step=epoch, prefix="val/")
             metrics.update({f"val_{k}": v for k, v in val.items()})
         history.append(metrics)
-        saving = epoch % checkpoint_every == 0 or epoch == epochs
+        stop = False
+        if stopping:
+            if metrics["val_loss"] < best_val - early_stop_min_delta:
+                best_val, since_best = metrics["val_loss"], 0
+            else:
+                since_best += 1
+            stop = since_best >= early_stop_patience and epoch < epochs
+            if stop:
+                log.info("%s: validation loss has not improved for %d epochs (best %.4f): stopping at epoch %d of %d",
+                         desc, since_best, best_val, epoch, epochs)
+        saving = epoch % checkpoint_every == 0 or epoch == epochs or stop
 
         def save():
             rngs = distributed.gather_rng_states()  # every rank's (a collective); None in one process
             path = checkpoint_path(ckpt_dir, epoch)
             if main:
                 save_checkpoint(path, modules, {"optimizer": optimizer}, epoch=epoch, history=history,
-                                **({"rng_ranks": rngs} if rngs is not None else {}), **dict(extra_state or {}))
+                                **({"rng_ranks": rngs} if rngs is not None else {}),
+                                **({"early_stopped": True} if stop else {}), **dict(extra_state or {}))
             return path
 
         if saving:  # before the evaluation: a crash there must not lose the epoch just trained
@@ -249,7 +281,7 @@ def fit(
         if on_epoch_end is not None:
             loss_module.eval()
             if main:  # evaluations, figures, files: rank 0's; the others wait for its metrics
-                extra = on_epoch_end(epoch, dict(metrics)) or {}
+                extra = on_epoch_end(epoch, dict(metrics, last_epoch=epoch == epochs or stop)) or {}
             extra = distributed.broadcast_object(extra)
             log_metrics(logger, extra, step=epoch, prefix="eval/")
             metrics.update(extra)
@@ -260,6 +292,9 @@ def fit(
         level = logging.INFO if shown else logging.DEBUG
         log.log(level, "%s epoch %d/%d: %s", desc, epoch, epochs,
                 {k: round(v, 4) if isinstance(v, float) else v for k, v in metrics.items()})
+        if stop:
+            return {"history": history, "epoch": epoch, "resumed_from": resumed_from, "ckpt": ckpt,
+                    "early_stopped": True}
     return {"history": history, "epoch": max(start, epochs), "resumed_from": resumed_from, "ckpt": ckpt}
 
 
@@ -323,6 +358,11 @@ class OptimConfig:
     """Run the loss's forward under bf16 autocast (backward and the optimizer stay float32)."""
     compile: bool = False
     """Run the loss's forward through torch.compile (the first batches are slow while it compiles)."""
+    early_stop_patience: int = 0
+    """With validation demos (data.val_demos): stop after this many epochs without a lower validation loss; the
+    stopping epoch is evaluated as the last (0 = run every epoch)."""
+    early_stop_min_delta: float = 0.0
+    """The validation-loss improvement that counts for early_stop_patience (absolute)."""
 
     def __post_init__(self):
         if self.num_threads < 0:
@@ -433,6 +473,9 @@ class ActingConfig:
     """Seed of the rollouts (rollout i from a seed of (seed, i): every policy meets the same initial states)."""
     deterministic: bool = True
     """Act with the mode of each distribution (as the held-out evaluation does)."""
+    skill_action: str = ""
+    """Skills only: pin the action choice whatever ``deterministic`` says: "sample" (the reference code acts with
+    π^Z's mean z and a sampled action) or "mode"; "" = follow ``deterministic``."""
     workers: int = 1
     """Processes that run the rollouts."""
     bc: str = ""
@@ -446,6 +489,8 @@ class ActingConfig:
                              f"{self.num_rollouts}, {self.workers}, {self.max_steps}")
         if not (self.step_margin == 0 or self.step_margin >= 1) or not math.isfinite(self.step_margin):
             raise ValueError(f"acting.step_margin must be 0 (the task's horizon) or >= 1, got {self.step_margin}")
+        if self.skill_action not in ("", "sample", "mode"):
+            raise ValueError(f"acting.skill_action must be '', 'sample' or 'mode', got {self.skill_action!r}")
 
     def eval_config(self, task: str, max_steps: int) -> "EvalConfig":
         """The :class:`EvalConfig` of one task's rollouts."""
@@ -681,7 +726,7 @@ def evaluation_hook(eval_cfg: EvalConfig, make_actor: Callable[[], torch.nn.Modu
     state: dict = {}
 
     def hook(epoch: int, metrics: dict) -> dict:
-        due = eval_cfg.every > 0 and (epoch % eval_cfg.every == 0 or epoch == epochs)
+        due = eval_cfg.every > 0 and (epoch % eval_cfg.every == 0 or epoch == epochs or bool(metrics.get("last_epoch")))
         if not due:
             return {}
         actor = make_actor()
@@ -887,7 +932,8 @@ def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, opti
         modules={"model": model}, checkpoint_every=optim.checkpoint_every, logger=logger,
         grad_clip=optim.grad_clip or None, on_epoch_end=on_epoch_end, desc=desc, device=optim.device,
         extra_state={"model_config": dataclasses.asdict(model_config), "kind": kind}, bf16=optim.bf16,
-        compile=optim.compile, val_batches=val_loader,
+        compile=optim.compile, val_batches=val_loader, early_stop_patience=optim.early_stop_patience,
+        early_stop_min_delta=optim.early_stop_min_delta,
     )
 
 
@@ -1030,7 +1076,8 @@ def acting_report(model, acting: ActingConfig, train_ds, val_ds=None, *, bc_acto
                                                              arm_dim=cfg.arm_dim, gripper=cfg.gripper)
     if acting.tasks:
         tasks, evs = acting_tasks(acting, train_ds, task_ids=bool(cfg.num_tasks))
-        actors = {label: lambda: make_skill_actor(model, deterministic=acting.deterministic)}
+        actors = {label: lambda: make_skill_actor(model, deterministic=acting.deterministic,
+                                                  action=acting.skill_action or None)}
         if bc_actor is not None:
             actors["bc"] = lambda: bc_actor
         out["closed_loop"] = {}
