@@ -315,24 +315,38 @@ SUMMARY_MAX_LINES = 60
 
 
 def format_summary(metrics, log_path: Path | None = None) -> str:
-    """The job's JSON summary for the terminal: indented when short, one line when long (the indented form then
-    goes to ``summary.json`` beside the run's log), so a big job does not flood the terminal. Always valid JSON.
+    """The job's summary for the terminal. Short: indented JSON. Long: the indented form goes to ``summary.json``
+    beside the run's log, and the terminal gets the job's results table and output paths when it has them (the
+    ``"table"`` text and ``"outputs"`` of skills-pipeline and skills-acting), else the summary as one line of JSON,
+    so a big job does not flood the terminal. Every JSON printed or written is valid (NaN → null).
 
     Examples:
         >>> format_summary({"a": 1}).splitlines()
         ['{', '  "a": 1', '}']
         >>> len(format_summary({str(i): i for i in range(100)}).splitlines())
         1
+        >>> print(format_summary({"table": "method  success", "outputs": {"results.md": "runs/x/results.md"},
+        ...                       **{str(i): i for i in range(100)}}))
+        method  success
+        <BLANKLINE>
+        results.md: runs/x/results.md
     """
     pretty = json.dumps(metrics, indent=2, default=str, allow_nan=False)
     if pretty.count("\n") < SUMMARY_MAX_LINES:
         return pretty
+    saved = None
     if log_path is not None and log_path.parent.is_dir():
-        out = log_path.with_name("summary.json")
-        tmp = out.with_name(out.name + ".tmp")
+        saved = log_path.with_name("summary.json")
+        tmp = saved.with_name(saved.name + ".tmp")
         tmp.write_text(pretty + "\n")
-        os.replace(tmp, out)
-        logging.getLogger(__name__).info("summary (%d lines indented) in %s", pretty.count("\n") + 1, out)
+        os.replace(tmp, saved)
+        logging.getLogger(__name__).info("summary (%d lines indented) in %s", pretty.count("\n") + 1, saved)
+    if isinstance(metrics, dict) and isinstance(metrics.get("table"), str) and metrics["table"]:
+        lines = [metrics["table"], ""]
+        lines += [f"{name}: {path}" for name, path in (metrics.get("outputs") or {}).items()]
+        if saved is not None:
+            lines.append(f"summary: {saved}")
+        return "\n".join(lines)
     return json.dumps(metrics, default=str, allow_nan=False)
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,8 @@ class SkillLossConfig:
     """Weight of an extra NLL with detached skill weights (the reference code's "corrected" term: 1)."""
     finetune_z: str = "mean"
     """z while finetuning: π^Z's "mean" (DEPS) or a "sample" of π^Z."""
+    switch_weight: float = 0.0
+    """Skill-duration prior: weight of the probability that q switches skill between steps (0 = none, the paper)."""
 
     def __post_init__(self):
         if self.z_term not in ("kl", "mse"):
@@ -64,9 +67,9 @@ class SkillLossConfig:
             raise ValueError(f"loss.z_stat must be 'mean' or 'sample', got {self.z_stat!r}")
         if self.finetune_z not in ("mean", "sample"):
             raise ValueError(f"loss.finetune_z must be 'mean' or 'sample', got {self.finetune_z!r}")
-        for name in ("kl_k_weight", "kl_z_weight", "norm_weight", "z_noise_std", "detached_nll_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"loss.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("kl_k_weight", "kl_z_weight", "norm_weight", "z_noise_std", "detached_nll_weight", "switch_weight"):
+            if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
+                raise ValueError(f"loss.{name} must be finite and >= 0, got {getattr(self, name)}")
 
 
 def _model_config(**kw):

@@ -682,7 +682,8 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     return {
         "summary": summary,
         "paired": paired,
-        "table": _format_table(table, summary, paired) if len(table) else "",
+        "table": ((_format_table(table, summary, paired) if len(table) else "")
+                  + (f"\n\nacting diagnostics (pretrained, no finetuning):\n{format_acting(acting)}" if acting else "")),
         "pretrain_segments": seg,
         "acting": acting,
         "rollout_segments": rollout_segments,

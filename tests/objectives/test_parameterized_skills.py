@@ -269,3 +269,22 @@ def test_prev_action_conditioning_trains_all_networks():
     model, td = _setup(prior_prev_action=True)
     g = _grads(model, ParameterizedSkillLoss.from_model(model)(td))
     assert all(v > 0 for v in g.values()), g
+
+
+def test_switch_prior_is_the_probability_of_a_skill_change_between_steps():
+    """loss_switch = w · mean over consecutive valid step pairs of 1 − Σ_k q(k_t) q(k_{t−1}), computed pair by pair
+    from q's own logits; it is absent by default and in finetuning."""
+    model, td = _setup()
+    noise = torch.randn(2, 1, model.config.num_skills, model.config.param_dim)
+    out = ParameterizedSkillLoss.from_model(model, switch_weight=0.3)(td.clone(), noise=noise)
+    seq = td.clone()
+    model.encoder(seq)
+    model.q(seq)
+    q = torch.softmax(seq[model.q.tensor_keys.logits], -1)
+    terms = []
+    for b, n in enumerate(LENGTHS):
+        for t in range(1, n):
+            terms.append(1 - sum(float(q[b, t, k] * q[b, t - 1, k]) for k in range(model.config.num_skills)))
+    assert float(out["loss_switch"]) == pytest.approx(0.3 * sum(terms) / len(terms), rel=1e-5)
+    assert "loss_switch" not in ParameterizedSkillLoss.from_model(model)(td.clone(), noise=noise).keys()
+    assert "loss_switch" not in ParameterizedSkillLoss.from_model(model, switch_weight=0.3, finetune=True)(td.clone()).keys()

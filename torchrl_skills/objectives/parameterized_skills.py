@@ -12,7 +12,10 @@ Per valid step t of a padded ``[B, T]`` demo batch (the mask comes from ``keys.M
   with constant variances): Σ_k sg[q(k_t)] · mean_d (π^Z_loc(t, k) − z̄(k))², or Eq. 4's ``z_term="kl"``:
   Σ_k q(k_t) · KL(q(z | k) ‖ π^Z(z_t | k));
 * ``loss_norm`` = ``norm_weight`` · ‖z̄(k*_t)‖² with k*_t = argmax q(k_t) (``norm_on="argmax"``, DEPS) or
-  Σ_k q(k_t) ‖z̄(k)‖² (``norm_on="expected"``) — the skill-parameter norm penalty of §3.5.
+  Σ_k q(k_t) ‖z̄(k)‖² (``norm_on="expected"``) — the skill-parameter norm penalty of §3.5;
+* ``loss_switch`` (only with ``switch_weight`` > 0; not in the paper) = ``switch_weight`` · the probability that
+  q switches skill between consecutive valid steps, 1 − Σ_k q(k_t) q(k_{t−1}): a skill-duration prior that
+  favours longer segments.
 
 z̄ is q's mean z (``z_stat="mean"``, the reference code) or the sampled z (``z_stat="sample"``). Every term is a
 masked mean over the valid steps (the reference code divides each sum by the total valid length).
@@ -133,6 +136,7 @@ class ParameterizedSkillLoss(LossModule):
         detached_nll_weight (float): weight of the extra NLL with detached skill weights (DEPS: 1; default 0).
         finetune (bool): sample (k, z) from π^K/π^Z instead of q; q gets no gradient.
         finetune_z (str): z while finetuning: ``"mean"`` (π^Z's mean, DEPS) or ``"sample"`` (π^Z sample).
+        switch_weight (float): weight of the skill-duration prior ``loss_switch`` (0 = none, the paper).
         switch_threshold (float), constant_threshold (float): thresholds of the degenerate-mode flags.
 
     Keys (``set_keys``): ``action`` (``keys.ACTION``) and ``mask`` (``keys.MASK``); they are forwarded to q.
@@ -208,6 +212,7 @@ class ParameterizedSkillLoss(LossModule):
         finetune_z: str = "mean",
         switch_threshold: float = 2.0,
         constant_threshold: float = 0.95,
+        switch_weight: float = 0.0,
     ) -> None:
         if z_term not in ("kl", "mse"):
             raise ValueError(f"ParameterizedSkillLoss: z_term must be 'kl' or 'mse', got {z_term!r}.")
@@ -222,8 +227,9 @@ class ParameterizedSkillLoss(LossModule):
         if finetune_z not in ("mean", "sample"):
             raise ValueError(f"ParameterizedSkillLoss: finetune_z must be 'mean' or 'sample', got {finetune_z!r}.")
         for name, value in (("kl_k_weight", kl_k_weight), ("kl_z_weight", kl_z_weight), ("norm_weight", norm_weight),
-                            ("z_noise_std", z_noise_std), ("detached_nll_weight", detached_nll_weight)):
-            if value < 0:
+                            ("z_noise_std", z_noise_std), ("detached_nll_weight", detached_nll_weight),
+                            ("switch_weight", switch_weight)):
+            if not value >= 0:
                 raise ValueError(f"ParameterizedSkillLoss: {name} must be >= 0, got {value}.")
         if gumbel_tau <= 0:
             raise ValueError(f"ParameterizedSkillLoss: gumbel_tau must be > 0, got {gumbel_tau}.")
@@ -235,6 +241,7 @@ class ParameterizedSkillLoss(LossModule):
         self.gumbel_tau, self.z_noise_std, self.finetune = float(gumbel_tau), float(z_noise_std), bool(finetune)
         self.z_stat, self.finetune_z, self.detached_nll_weight = z_stat, finetune_z, float(detached_nll_weight)
         self.switch_threshold, self.constant_threshold = float(switch_threshold), float(constant_threshold)
+        self.switch_weight = float(switch_weight)
         self.reduction = "mean"
 
     @classmethod
@@ -341,6 +348,10 @@ class ParameterizedSkillLoss(LossModule):
         else:
             norm_t = (w_prob * (z_bar**2).sum(-1)).sum(-1)
         z_norm = self._reduce_loss(norm_t, mask=mask)
+        if self.switch_weight > 0 and need_q and not self.finetune:
+            both = mask[:, 1:] & mask[:, :-1]
+            stay = (q_prob[:, 1:] * q_prob[:, :-1]).sum(-1)
+            out["loss_switch"] = self.switch_weight * self._reduce_loss(1 - stay, mask=both)
         out["loss_kl_k"] = self.kl_k_weight * kl_k
         out["loss_kl_z"] = self.kl_z_weight * kl_z
         out["loss_norm"] = self.norm_weight * z_norm
