@@ -172,6 +172,43 @@ def learn_vocabulary(model, ds, bpe: BPEConfig, path: Path) -> dict:
             "codes_used": len({c for s in seqs for c in s})}
 
 
+def codebook_health(history: list[dict], num_codes: int) -> dict:
+    """How the stage-I codebook fared over the epochs of a :func:`fit` history:
+
+    * ``vq_loss`` / ``vq_vs_best``: the VQ terms (codebook + commitment, unweighted) at the end and over their best;
+      they grow with the scale of the action vectors, so they are reported, not judged;
+    * ``loss_regression``: how much of its progress the total loss has given back at the end, (end − best) /
+      (first − best): 0 = at its best, 1 = back where it started (the diverging codebook of the gradient VQ: 1.5–2.2);
+    * ``codes_used`` and ``perplexity`` at the end;
+    * ``diverged``: the total loss gave back more than half its progress, or the codebook collapsed (perplexity
+      below 1.5: about one code in use).
+
+    Examples:
+        >>> h = [{"loss": 5.0, "codebook": .1, "commitment": .1, "codes_used": 4, "code_perplexity": 3.0},
+        ...      {"loss": -2.0, "codebook": .2, "commitment": .1, "codes_used": 4, "code_perplexity": 3.5},
+        ...      {"loss": 4.0, "codebook": .3, "commitment": .2, "codes_used": 1, "code_perplexity": 1.0}]
+        >>> out = codebook_health(h, 4)
+        >>> round(out["loss_regression"], 3), out["diverged"]
+        (0.857, True)
+        >>> codebook_health(h[:2], 4)["diverged"]
+        False
+    """
+    import math
+
+    if not history:
+        return {}
+    losses = [float(h["loss"]) for h in history]
+    vq = [float(h.get("codebook", 0.0)) + float(h.get("commitment", 0.0)) for h in history]
+    first, best, end = losses[0], min(losses), losses[-1]
+    regression = (end - best) / (first - best) if first > best else 0.0
+    last = history[-1]
+    codes, perp = float(last.get("codes_used", math.nan)), float(last.get("code_perplexity", math.nan))
+    return {"vq_loss": vq[-1], "vq_vs_best": vq[-1] / min(vq) if min(vq) > 0 else math.nan,
+            "loss_regression": regression, "codes_used": codes, "perplexity": perp,
+            "quantization_error": float(last.get("quantization_error", math.nan)),
+            "diverged": bool(regression > 0.5 or perp < 1.5)}
+
+
 def main(cfg: PretrainPriseConfig) -> dict:
     """Stages I and II; returns the final metrics, the checkpoint and the tokenizer paths."""
     from torchrl_skills.modules.normalization import fit_input_normalization
@@ -189,10 +226,23 @@ def main(cfg: PretrainPriseConfig) -> dict:
     loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)
     logger = make_logger(cfg.log.backend, run_dir, "pretrain-prise", project=cfg.log.project)
 
-    def stage_two(epoch: int, metrics: dict) -> dict:  # the vocabulary of each checkpoint's codes
+    seen: list[dict] = []
+    warned = {"diverged": False}
+
+    def stage_two(epoch: int, metrics: dict) -> dict:  # the codebook's health; the vocabulary of each checkpoint
+        seen.append(metrics)
+        health = codebook_health(seen, cfg.model.num_codes)
+        if health["diverged"] and not warned["diverged"] and epoch > 5:
+            warned["diverged"] = True
+            why = (f"the total loss gave back {100 * health['loss_regression']:.0f} % of its progress"
+                   if health["loss_regression"] > 0.5 else f"perplexity {health['perplexity']:.1f}: the codebook collapsed")
+            log.warning("pretrain-prise epoch %d: the codebook is diverging (%s; %d of %d codes used, VQ loss %.1fx its "
+                        "best); the EMA codebook (model.vq_ema_decay > 0, the default) keeps it stable", epoch, why,
+                        health["codes_used"], cfg.model.num_codes, health["vq_vs_best"])
+        out = {f"codebook_{k}": float(v) for k, v in health.items() if k in ("vq_vs_best", "loss_regression")}
         if epoch % cfg.optim.checkpoint_every and epoch != cfg.optim.epochs:
-            return {}
-        return learn_vocabulary(model, ds, cfg.bpe, tokenizer_path(run_dir, epoch))
+            return out
+        return out | learn_vocabulary(model, ds, cfg.bpe, tokenizer_path(run_dir, epoch))
 
     out = fit_model(loss, model, loader, cfg.optim, run_dir, kind="prise", model_config=cfg.model, logger=logger,
                     on_epoch_end=stage_two, desc="pretrain-prise",
@@ -203,11 +253,18 @@ def main(cfg: PretrainPriseConfig) -> dict:
         vocab = learn_vocabulary(model, ds, cfg.bpe, final) if not final.is_file() else {}
         (run_dir / "tokenizer.json").write_text(final.read_text())
     last = out["history"][-1] if out["history"] else {}
+    health = codebook_health(out["history"], cfg.model.num_codes)
+    if health:
+        log.info("pretrain-prise codebook: %d of %d codes used, perplexity %.2f, quantisation error %.3f, the total loss "
+                 "%.0f %% off its best%s", health["codes_used"], cfg.model.num_codes, health["perplexity"],
+                 health["quantization_error"], 100 * health["loss_regression"],
+                 " (DIVERGED)" if health["diverged"] else "")
     return {
         "epochs": out["epoch"],
         "resumed_from": out["resumed_from"],
         "checkpoint": str(out["ckpt"]),
         "tokenizer": str(run_dir / "tokenizer.json"),
+        "codebook": health,
         "final": {k: v for k, v in (last | vocab).items() if isinstance(v, (int, float))},
         "wall_time_s": round(time.time() - start, 1),
     }

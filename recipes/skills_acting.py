@@ -172,20 +172,28 @@ def _cpu_base(num_tasks: int) -> Variant:
                    pretrain=OptimConfig(epochs=150, lr=2e-3, checkpoint_every=50, grad_clip=1.0, num_threads=1))
 
 
-#: the ablation of docs/results-skills.md ("Acting in distribution"): each changes one thing of the base, except
-#: where it combines the ones that helped
+#: the ablation of docs/results-skills.md ("Acting in distribution") on 10 demos per task: each variant changes
+#: one thing of the base (DEPS's Markov π^A with normalised inputs), except lstm_z4, which combines two
 CPU_VARIANTS = [
     "raw: model.normalize_inputs=false",
     "default:",
     "markov3: model.markov_dim=3",
-    "markov9: model.markov_dim=9",
     "lstm: model.subpolicy=lstm",
     "z4: model.param_dim=4",
+    "lstm_z4: model.subpolicy=lstm, model.param_dim=4",
     "sets3: model.n_param_sets=3",
     "k10: model.num_skills=10",
-    "sampled: deterministic=false",
-    "markov3_e300: model.markov_dim=3, pretrain.epochs=300",
+    "switch: loss.switch_weight=0.1",
     "nomemory: model.prior_memory=false",
+]
+#: the same question on 30 demos per task and 200 epochs; the acting variants reuse lstm_z4's pretraining
+CPU30_VARIANTS = [
+    "default:",
+    "lstm_z4: model.subpolicy=lstm, model.param_dim=4",
+    "lstm_z8: model.subpolicy=lstm, model.param_dim=8",
+    "lstm_z4_k10: model.subpolicy=lstm, model.param_dim=4, model.num_skills=10",
+    "lstm_z4_sampled: model.subpolicy=lstm, model.param_dim=4, deterministic=false",
+    "lstm_z4_refcode: model.subpolicy=lstm, model.param_dim=4, action=sample",
 ]
 
 
@@ -201,6 +209,16 @@ def cpu() -> SkillsActingConfig:
         acting=ActingConfig(tasks=["robosuite/Lift", "robosuite/PickPlaceCan"], num_rollouts=40))
 
 
+def cpu30() -> SkillsActingConfig:
+    """The cpu ablation on 30 training demos per task (+ 2 validation), 200 pretraining epochs (skills and BC)."""
+    cfg = cpu()
+    cfg.run_dir = "runs/skills-acting-30"
+    cfg.demos_per_task, cfg.train_demos = 32, 30
+    cfg.variants = list(CPU30_VARIANTS)
+    cfg.base.pretrain.epochs = cfg.bc_pretrain.epochs = 200
+    return cfg
+
+
 def smoke() -> SkillsActingConfig:
     """Seconds: Lift and Stack, 3 demos each (2 train + 1 validation), tiny models, 2 epochs, one seed, 2 variants,
     1 rollout of at most 8 steps on Lift."""
@@ -214,7 +232,7 @@ def smoke() -> SkillsActingConfig:
         acting=ActingConfig(tasks=["robosuite/Lift"], num_rollouts=1, max_steps=8), bootstrap=100)
 
 
-PRESETS = {"smoke": smoke, "cpu": cpu}
+PRESETS = {"smoke": smoke, "cpu": cpu, "cpu30": cpu30}
 
 
 # ----------------------------------------------------------------------------- cells
@@ -252,7 +270,7 @@ def _run_cell(cfg: SkillsActingConfig, method: str, variant: Variant | None, see
     tasks = [dataset_task_name(t, names) or t for t in cfg.tasks]
     data = DataConfig(root=str(demos), tasks=tasks, num_demos=cfg.train_demos, val_demos=cfg.val_demos,
                       batch_size=cfg.batch_size)
-    run_dir = Path(cfg.run_dir) / method / f"seed{seed}"
+    run_dir = Path(cfg.run_dir) / "train" / _training_id(cfg, method, variant) / f"seed{seed}"
     logcfg = LogConfig(run_dir=str(run_dir), backend=cfg.log_backend)
     acting = copy.deepcopy(cfg.acting)
     if method == "bc":
@@ -282,6 +300,22 @@ def _run_cell(cfg: SkillsActingConfig, method: str, variant: Variant | None, see
     history = _history(run_dir)
     report.update(method=method, seed=seed, wall_time_s=round(time.time() - start, 1), val_loss=history)
     return report
+
+
+def _training_id(cfg: SkillsActingConfig, method: str, variant: Variant | None) -> str:
+    """The run directory name of what a method trains: variants that differ only in how they act share one
+    pretraining (a rerun of pretrain-skills on a finished run directory just loads it)."""
+    import hashlib
+
+    from torchrl_skills.utils.config import config_to_dict
+
+    if method == "bc":
+        what = {"model": config_to_dict(cfg.bc_model), "pretrain": config_to_dict(cfg.bc_pretrain)}
+    else:
+        what = {k: config_to_dict(getattr(variant, k)) for k in ("model", "loss", "pretrain")}
+    what.update(demos=cfg.demos or "collected", train=cfg.train_demos, val=cfg.val_demos, batch=cfg.batch_size)
+    digest = hashlib.sha1(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    return f"{'bc' if method == 'bc' else 'skills'}-{digest}"
 
 
 def _history(run_dir: Path) -> list:

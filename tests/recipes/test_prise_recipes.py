@@ -123,3 +123,38 @@ def test_cli_builds_both_jobs():
     fc = make_config("finetune-prise", "cpu", ["method=prise-lift"])
     assert fc.method == "prise-lift" and fc.pretrained == "runs/prise/pretrain"
     assert set(P.PRESETS) == set(F.PRESETS) == {"smoke", "cpu", "paper"}
+
+
+@pytest.fixture(scope="module")
+def robosuite_demos(tmp_path_factory):
+    from torchrl_skills.envs.collect import collect_dataset
+
+    root = tmp_path_factory.mktemp("prise-vq") / "demos"
+    collect_dataset(root, ["robosuite/Lift", "robosuite/Stack", "robosuite/PickPlaceCan"], 4, cameras=(), seed=0,
+                    horizon=300, progress=False)
+    return root
+
+
+def _vq_run(root, run_dir, **model):
+    from torchrl_skills.recipes import pretrain_prise
+    from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig
+
+    cfg = pretrain_prise.PretrainPriseConfig(
+        data=DataConfig(root=str(root), batch_size=4), model=pretrain_prise._cpu_model(3, 23),
+        loss=pretrain_prise.PriseLossConfig(decoder_weight=1.0),
+        bpe=pretrain_prise.BPEConfig(vocab_size=40, min_frequency=5, max_token_length=20),
+        optim=OptimConfig(epochs=40, lr=1e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1, seed=95),
+        log=LogConfig(run_dir=str(run_dir), backend="none"))
+    for k, v in model.items():
+        setattr(cfg.model, k, v)
+    return pretrain_prise.main(cfg)["codebook"]
+
+
+def test_the_ema_codebook_does_not_collapse_where_the_gradient_codebook_does(robosuite_demos, tmp_path):
+    """issue 29: on real robosuite demos (the cpu preset's model and optimisation, 12 demos, 40 epochs) PRISE's
+    gradient-trained codebook collapses to one code and its VQ loss runs to hundreds of times its best; the EMA
+    codebook with dead-code restarts (the default) keeps several codes and its VQ loss within 20x its best."""
+    new = _vq_run(robosuite_demos, tmp_path / "ema")
+    assert not new["diverged"] and new["codes_used"] >= 3 and new["vq_vs_best"] < 20, new
+    old = _vq_run(robosuite_demos, tmp_path / "grad", vq_ema_decay=0.0, vq_restart_dead=0.0)
+    assert old["diverged"] and old["codes_used"] <= 2 and old["vq_vs_best"] > 100, old

@@ -364,10 +364,12 @@ class PriseModelConfig:
     checkpoint, kept when finetuning), as the skill model and BC do."""
     vq_normalize: bool = False
     """l2-normalise the pre-quantisation vectors and the codes (see VectorQuantizer)."""
-    vq_ema_decay: float = 0.0
-    """> 0: EMA codebook updates with this decay instead of gradient steps (VQ-VAE-2; 0 = PRISE's gradient codebook)."""
-    vq_restart_dead: float = 0.0
-    """> 0: restart codes whose EMA usage falls below this fraction of the mean usage (0 = never)."""
+    vq_ema_decay: float = 0.99
+    """> 0: EMA codebook updates with this decay instead of gradient steps (VQ-VAE-2); 0 = PRISE's gradient codebook,
+    which diverged on the cpu demos (total loss from -4.5 at its best to +16 to +20 at epoch 40 on 3 seeds, 6-7 of 10
+    codes used, perplexity 3.6-3.8; docs/prise.md)."""
+    vq_restart_dead: float = 0.01
+    """> 0: restart codes whose EMA usage falls below this fraction of the mean usage (0 = never, PRISE)."""
     vocab_size: int = 0
     """V, the BPE vocabulary of the token policy (0 = no token policy yet; set by PriseModel.add_token_policy)."""
     max_token_length: int = 0

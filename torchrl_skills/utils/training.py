@@ -938,8 +938,9 @@ def fit_model(loss_module: torch.nn.Module, model: torch.nn.Module, loader, opti
 
 
 #: model-config fields added after checkpoints were written, with the value that rebuilds those checkpoints' models
-#: (a checkpoint from before input normalisation holds raw-input weights and no statistics)
-LEGACY_MODEL_DEFAULTS = {"normalize_inputs": False}
+#: (a checkpoint from before input normalisation holds raw-input weights and no statistics; one from before the
+#: PRISE EMA codebook has a gradient-trained codebook and no EMA buffers)
+LEGACY_MODEL_DEFAULTS = {"normalize_inputs": False, "vq_ema_decay": 0.0, "vq_restart_dead": 0.0}
 
 
 def model_config_from(cls, stored: Mapping):
