@@ -187,6 +187,10 @@ class SkillsPipelineConfig:
     report_only: bool = False
     """Train and evaluate nothing: write the table from the cells that have finished (a progress report of a long
     run, e.g. while other processes run the missing cells); the missing cells are listed."""
+    compare_to: str = ""
+    """A reference run's results.csv (e.g. the docs' run on another machine): the rows of this run (method x task,
+    and each method's mean) that fall outside the reference's 95 % intervals are listed in results.md and the
+    log (empty = no comparison)."""
     acting: ActingConfig = field(default_factory=ActingConfig)
     """The acting diagnostics of the pretrained skills and BC (no finetuning), beside Table 1: closed loop on
     acting.tasks (pretraining tasks, in distribution, the same initial states for both), teacher-forced scores on
@@ -221,6 +225,9 @@ class SkillsPipelineConfig:
                 f"val_demos={self.val_demos} needs train_demos > 0 and collect.heldout_demos > 0 (got "
                 f"{self.train_demos}, {self.collect.heldout_demos}): the validation demos are the ones after the "
                 "training demos of each task (LIBERO: train_demos=45 collect.heldout_demos=45 val_demos=5)")
+        if self.compare_to and not Path(self.compare_to).is_file():
+            raise FileNotFoundError(f"compare_to={self.compare_to!r}: no such results.csv; give the results.csv of the "
+                                    "reference run (e.g. runs/skills-pipeline/results.csv of another machine)")
         if self.libero_dir and self.demos:
             raise ValueError(f"give libero_dir (LIBERO files to import) or demos (an imported dataset), not both: "
                              f"libero_dir={self.libero_dir!r}, demos={self.demos!r}")
@@ -660,6 +667,14 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     log.info("skills-pipeline stage 4/4: statistics, figures, results.md")
     summary = _summaries(table, cfg.bootstrap)
     paired = _paired_tests(table, cfg, pts)
+    comparison = {}
+    if cfg.compare_to and len(table):
+        from torchrl_skills.evaluation.report import compare_to_reference, format_comparison
+
+        comparison = compare_to_reference(table, ResultsTable.from_csv(cfg.compare_to), n_boot=cfg.bootstrap)
+        comparison["text"] = format_comparison(comparison)
+        comparison["reference"] = cfg.compare_to
+        log.info("skills-pipeline: against %s\n%s", cfg.compare_to, comparison["text"])
     if len(table):
         plot_success_curve(table, run / "success_curve.png", title="Held-out tasks: success vs finetuning epoch")
     if missing:
@@ -671,6 +686,8 @@ def main(cfg: SkillsPipelineConfig) -> dict:
                         for k, o in finetune_out.items() if k[2] == "skills"}
     timings["total_s"] = round(time.time() - start, 1)
     text = _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent.totals(), acting)
+    if comparison:
+        text += (f"\n## Against the reference run `{cfg.compare_to}`\n\n```\n{comparison['text']}\n```\n")
     if missing:
         text += f"\n**Partial**: {len(missing)} of {len(cells)} cells have not finished: {', '.join(missing)}.\n"
     tmp = run / "results.md.tmp"
@@ -686,6 +703,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
                   + (f"\n\nacting diagnostics (pretrained, no finetuning):\n{format_acting(acting)}" if acting else "")),
         "pretrain_segments": seg,
         "acting": acting,
+        "comparison": comparison,
         "rollout_segments": rollout_segments,
         "timings": timings,
         "missing_cells": missing,
