@@ -216,13 +216,18 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="torchrl-skills", description=__doc__.split("\n")[0], add_help=False)
     parser.add_argument("job", nargs="?", help="job to run, or 'list'")
     parser.add_argument("-h", "--help", action="store_true", help="this help, or a job's fields with `<job> --help`")
-    parser.add_argument("--preset", default="cpu", help="smoke | cpu | paper (default: cpu)")
+    parser.add_argument("--preset", action="append", default=None, help="smoke | cpu | paper (default: cpu); once")
     parser.add_argument("--show", action="store_true", help="print the resolved config and exit")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("--nproc", type=int, default=1,
                         help=f"train in N processes (torchrun, DDP; jobs: {', '.join(DDP_JOBS)})")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. seed=1 (see <job> --help)")
     args = parser.parse_intermixed_args(argv)
+    presets = args.preset or ["cpu"]
+    if len(presets) > 1:
+        parser.error(f"--preset given {len(presets)} times ({', '.join(presets)}); give one preset and change fields "
+                     "with key=value")
+    args.preset = presets[0]
     if args.help or args.job is None:
         if args.job in (None, "list"):
             parser.print_help()
@@ -264,12 +269,18 @@ def main(argv=None) -> int:
             # on stderr, so that stdout stays the config's JSON
             print("resolved at run time: " + json.dumps(json_safe(module.resolved(cfg)), default=str), file=sys.stderr)
         return 0
+    log_path = run_log_path(cfg)
+    fresh_dir = log_path.parent if log_path is not None and not log_path.parent.exists() else None
     try:
         from torchrl_skills.utils.training import check_config_devices
 
         check_config_devices(cfg)  # before any work: optim.device=cuda on a CPU machine is one line, not a traceback
         with _run_log(cfg, args.job):
-            metrics = module.main(cfg)
+            try:
+                metrics = module.main(cfg)
+            except BaseException:
+                _remove_refused_run(fresh_dir)
+                raise
         main_rank = distributed.is_main()
         distributed.shutdown()
         if not main_rank:  # under torchrun rank 0 prints the summary
@@ -290,6 +301,18 @@ def main(argv=None) -> int:
         return 2
     print(format_summary(json_safe(metrics), run_log_path(cfg)))
     return 0
+
+
+def _remove_refused_run(run_dir: Path | None) -> None:
+    """A run directory this invocation created and that holds no checkpoint or dataset yet is removed when the
+    job fails, so a refused run (a bad config, a missing pretrained run) leaves nothing behind."""
+    import shutil
+
+    if run_dir is None or not run_dir.is_dir():
+        return
+    kept = [p for p in run_dir.rglob("*") if p.is_file() and p.name not in ("config.json", "torchrl-skills.log", ".lock")]
+    if not kept:
+        shutil.rmtree(run_dir, ignore_errors=True)
 
 
 def _without_nproc(argv) -> list[str]:

@@ -172,7 +172,10 @@ def test_checkpoints_from_before_normalisation_still_load(tmp_path):
     out = pretrain_skills.main(cfg)
     payload = torch.load(out["checkpoint"], weights_only=False)
     del payload["model_config"]["normalize_inputs"]
-    torch.save(payload, out["checkpoint"])
+    torch.save(payload, out["checkpoint"])  # as written before normalisation (and before checkpoint digests)
+    from torchrl_skills.utils.checkpoint import digest_path
+
+    digest_path(out["checkpoint"]).unlink()
     model, loaded = finetune_skills.load_skill_model(tmp_path / "run")
     assert model.pi_a.net.state_norm is None and model.encoder.state_norm is None
     assert model.config.normalize_inputs is False

@@ -12,9 +12,11 @@ from torchrl_skills.objectives.prise import PriseLoss, PriseTokenLoss
 
 
 def tiny_model(seed=0, **kw):
+    """A tiny PRISE model; the gradient-trained codebook of PRISE's reference code unless kw sets the EMA one."""
     torch.manual_seed(seed)
     base = dict(image_keys=(), latent_dim=8, history=3, transformer_layers=1, transformer_heads=2, transformer_ff=16,
-                hidden_dim=16, decoder_hidden=(16,), token_hidden=(16,), n_components=2, num_codes=4)
+                hidden_dim=16, decoder_hidden=(16,), token_hidden=(16,), n_components=2, num_codes=4,
+                vq_ema_decay=0.0, vq_restart_dead=0.0)
     return make_prise_model(PriseModelConfig(**(base | kw)))
 
 
@@ -203,3 +205,47 @@ def test_set_keys_nested():
     loss = PriseLoss(model).set_keys(action=("demo", "act"))
     assert ("demo", "act") in loss.in_keys
     assert loss(td)["loss_decoder"].shape == ()
+
+
+def test_ema_codebook_update_is_the_decayed_mean_of_the_assigned_vectors():
+    """In training mode the EMA quantiser moves each code to (decayed count-weighted) mean of the vectors assigned
+    to it, computed here code by code; the codebook then gets no gradient from the VQ term, and in eval mode the
+    codebook does not move."""
+    from torchrl_skills.modules.prise import VectorQuantizer
+
+    torch.manual_seed(0)
+    vq = VectorQuantizer(3, 2, ema_decay=0.9)
+    count0, sum0 = vq.ema_count.clone(), vq.ema_sum.clone()
+    u = torch.randn(10, 2)
+    idx = vq.nearest(u)
+    vq.train()
+    _, index, e = vq(u)
+    assert torch.equal(index, idx)
+    for k in range(3):
+        sel = u[idx == k]
+        count = 0.9 * count0[k] + 0.1 * len(sel)
+        total = 0.9 * sum0[k] + 0.1 * sel.sum(0)
+        assert torch.allclose(vq.ema_count[k], count) and torch.allclose(vq.ema_sum[k], total, atol=1e-6)
+    n = vq.ema_count.sum()
+    smoothed = (vq.ema_count + 1e-5) / (n + 3e-5) * n
+    assert torch.allclose(vq.codebook.weight, vq.ema_sum / smoothed.unsqueeze(-1), atol=1e-6)
+    assert not vq.codebook.weight.requires_grad
+    vq.eval()
+    before = vq.codebook.weight.clone()
+    vq(torch.randn(5, 2))
+    assert torch.equal(vq.codebook.weight, before)
+
+
+def test_dead_codes_are_restarted_on_batch_vectors():
+    from torchrl_skills.modules.prise import VectorQuantizer
+
+    torch.manual_seed(0)
+    vq = VectorQuantizer(4, 2, restart_dead=0.5)
+    vq.train()
+    u = torch.randn(8, 2) + 100.0  # every vector is nearest to one code: the other three die
+    for _ in range(30):
+        vq(u)
+    used = vq.nearest(u).unique().numel()
+    assert used > 1  # restarted codes sit on batch vectors, so they win some of them
+    d = torch.cdist(vq.codebook.weight.detach(), u).min(1).values
+    assert (d < 1e-4).sum() >= 3

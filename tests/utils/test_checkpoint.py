@@ -51,5 +51,6 @@ def test_read_checkpoint_with_mmap_sees_the_same_payload_and_the_same_errors(tmp
     assert torch.equal(mapped["modules"]["net"]["weight"], full["modules"]["net"]["weight"])
     path.write_bytes(path.read_bytes()[:100])
     for mmap in (True, False):
-        with pytest.raises(CorruptCheckpointError, match="corrupt checkpoint, cannot be read"):
+        # mmap reads do not check the digest (they read little), full reads do: both refuse the file
+        with pytest.raises(CorruptCheckpointError, match="corrupt checkpoint, (cannot be read|its sha256)"):
             read_checkpoint(path, mmap=mmap)

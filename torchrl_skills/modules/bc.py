@@ -111,7 +111,10 @@ class BCModelConfig:
     checkpoint, kept when finetuning), as the skill model does."""
 
     def __post_init__(self) -> None:
-        if self.min_scale <= 0:
+        from torchrl_skills.utils.config import check_model_sizes
+
+        check_model_sizes(self)
+        if not self.min_scale > 0:
             raise ValueError(f"BCModelConfig.min_scale must be > 0, got {self.min_scale}")
         for name in ("lstm_hidden", "lstm_layers", "n_components", "arm_dim"):
             if int(getattr(self, name)) < 1:

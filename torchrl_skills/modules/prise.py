@@ -376,6 +376,14 @@ class PriseModelConfig:
     """Longest token in codes (set with vocab_size)."""
 
     def __post_init__(self) -> None:
+        from torchrl_skills.utils.config import check_model_sizes
+
+        check_model_sizes(self)
+        if not self.min_scale > 0:
+            raise ValueError(f"PriseModelConfig.min_scale must be > 0, got {self.min_scale}")
+        if not 0.0 <= self.vq_ema_decay < 1.0 or not 0.0 <= self.vq_restart_dead < 1.0:
+            raise ValueError(f"PriseModelConfig.vq_ema_decay and vq_restart_dead must be in [0, 1), got "
+                             f"{self.vq_ema_decay}, {self.vq_restart_dead}")
         for name in ("latent_dim", "history", "transformer_layers", "transformer_heads", "transformer_ff", "hidden_dim",
                      "num_codes", "n_components", "arm_dim"):
             if int(getattr(self, name)) < 1:

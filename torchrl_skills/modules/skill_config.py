@@ -102,10 +102,16 @@ class SkillModelConfig:
     on which π^A's tanh compression saturates."""
 
     def __post_init__(self) -> None:
+        from torchrl_skills.utils.config import check_model_sizes
+
+        check_model_sizes(self)
         for name in ("num_skills", "param_dim", "n_param_sets", "q_hidden", "q_layers", "prior_hidden",
                      "prior_layers", "n_components", "arm_dim", "subpolicy_state_dim", "markov_dim"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"SkillModelConfig.{name} must be >= 1, got {getattr(self, name)}.")
+        for name in ("param_min_scale", "q_fixed_scale", "action_min_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SkillModelConfig.{name} must be > 0, got {getattr(self, name)}.")
         if self.camera not in ("resnet18", "conv"):
             raise ValueError(f"SkillModelConfig.camera must be 'resnet18' or 'conv', got {self.camera!r}.")
         if self.norm not in ("batch", "group"):

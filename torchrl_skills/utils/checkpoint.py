@@ -11,6 +11,8 @@ Examples:
 """
 from __future__ import annotations
 
+import errno
+import hashlib
 import logging
 import os
 import pickle
@@ -23,7 +25,7 @@ import numpy as np
 import torch
 
 __all__ = ["save_checkpoint", "load_checkpoint", "apply_checkpoint", "latest_checkpoint", "resume_checkpoint", "get_rng_state",
-           "set_rng_state", "CorruptCheckpointError", "check_device"]
+           "set_rng_state", "CorruptCheckpointError", "check_device", "digest_path", "file_digest", "verify_digest"]
 
 log = logging.getLogger(__name__)
 
@@ -100,9 +102,59 @@ def save_checkpoint(
         **extra,
     }
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    side = digest_path(path)
+    side_tmp = side.with_name(side.name + ".tmp")
+    try:
+        torch.save(payload, tmp)
+        side_tmp.write_text(f"{file_digest(tmp)}  {path.name}\n")
+        # the digest lands first: a kill between the two renames leaves an old checkpoint beside a digest that
+        # does not match it, which load refuses (and resume falls back from) instead of loading unverified
+        os.replace(side_tmp, side)
+        os.replace(tmp, path)
+    except OSError as err:
+        for leftover in (tmp, side_tmp):
+            leftover.unlink(missing_ok=True)
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise OSError(err.errno, f"no space left to write the checkpoint {path} (the partial file was removed; "
+                                     "free some space and rerun: the run resumes from its last complete checkpoint)") from None
+        raise
     return path
+
+
+def digest_path(path: str | os.PathLike) -> Path:
+    """``<checkpoint>.sha256``: the digest written with each checkpoint."""
+    path = Path(path)
+    return path.with_name(path.name + ".sha256")
+
+
+def file_digest(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """sha256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def verify_digest(path: str | os.PathLike) -> bool | None:
+    """Checks a checkpoint against its ``.sha256`` (True), or returns None when it has none (written before
+    digests existed).
+
+    Raises:
+        CorruptCheckpointError: the bytes do not match the digest written with them.
+    """
+    path = Path(path)
+    side = digest_path(path)
+    if not side.is_file():
+        return None
+    expected = side.read_text().split()[0] if side.read_text().strip() else ""
+    actual = file_digest(path)
+    if actual != expected:
+        raise CorruptCheckpointError(f"{path}: corrupt checkpoint, its sha256 ({actual[:12]}...) is not the one "
+                                     f"written with it ({expected[:12] or 'empty'}... in {side.name}): the file was "
+                                     "changed or damaged after it was saved; delete it to resume from the previous "
+                                     "one, or start over with log.fresh=true")
+    return True
 
 
 def load_checkpoint(
@@ -175,6 +227,8 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
                                      "the previous one, or start over with log.fresh=true") from err
     if not isinstance(payload, dict) or "modules" not in payload:
         raise CorruptCheckpointError(f"{path}: not a torchrl_skills checkpoint (no 'modules' entry)")
+    if not mmap:  # torch does not check the zip CRCs: a flipped byte in a tensor loads silently, the digest does not
+        verify_digest(path)
     return payload
 
 
@@ -189,11 +243,19 @@ def resume_checkpoint(
     Returns:
         ``(path, payload)``, or ``(None, None)`` when there is none (or none readable).
     """
+    bad = []
     for path in reversed(_numbered(directory, pattern)):
         try:
-            return path, load_checkpoint(path, modules, optimizers)
+            payload = load_checkpoint(path, modules, optimizers)
         except CorruptCheckpointError as err:
-            log.warning("%s; falling back to the previous checkpoint", err)
+            bad.append(path)
+            log.warning("%s", err)
+            continue
+        if bad:
+            log.warning("falling back to %s: the newest checkpoint %s is damaged (%d skipped)", path, bad[0], len(bad))
+        return path, payload
+    if bad:
+        log.warning("no readable checkpoint in %s (%d damaged): starting from scratch", directory, len(bad))
     return None, None
 
 

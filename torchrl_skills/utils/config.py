@@ -23,12 +23,14 @@ from __future__ import annotations
 import ast
 import dataclasses
 import json
+import math
 import os
 import typing
 from pathlib import Path
 from typing import Any, Sequence
 
-__all__ = ["apply_overrides", "config_to_dict", "save_config", "parse_value", "field_docs", "describe_config", "json_safe"]
+__all__ = ["apply_overrides", "config_to_dict", "save_config", "parse_value", "field_docs", "describe_config", "json_safe",
+           "check_numbers", "check_model_sizes"]
 
 
 def parse_value(text: str, typ: Any) -> Any:
@@ -67,7 +69,10 @@ def parse_value(text: str, typ: Any) -> Any:
     if typ is int:
         return int(text)
     if typ is float:
-        return float(text)
+        value = float(text)
+        if not math.isfinite(value):
+            raise ValueError(f"expected a finite number, got {text!r}")
+        return value
     if typ is str or typ is Any:
         return text
     try:
@@ -165,6 +170,61 @@ def _revalidate(cfg: Any) -> None:
     post = getattr(cfg, "__post_init__", None)
     if post is not None:
         post()
+    check_numbers(cfg)
+
+
+def check_numbers(cfg: Any, prefix: str = "") -> None:
+    """Every float of a dataclass config (fields at any depth, and the items of list / tuple fields) is finite,
+    whether or not the chosen model uses the field.
+
+    Raises:
+        ValueError: the first NaN or inf found, named by its dotted field path.
+
+    Examples:
+        >>> import dataclasses
+        >>> @dataclasses.dataclass
+        ... class C:
+        ...     lr: float = float("nan")
+        >>> check_numbers(C())
+        Traceback (most recent call last):
+        ...
+        ValueError: config field lr=nan is not a finite number; give a finite value
+    """
+    if not dataclasses.is_dataclass(cfg):
+        return
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        name = prefix + f.name
+        if dataclasses.is_dataclass(value):
+            check_numbers(value, name + ".")
+            continue
+        items = value if isinstance(value, (list, tuple)) else [value]
+        for v in items:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError(f"config field {name}={value!r} is not a finite number; give a finite value")
+
+
+def check_model_sizes(cfg: Any, *, minimum: dict | None = None) -> None:
+    """A model config's sizes are in range, used by the chosen variant or not: every int field >= 0 (or the
+    ``minimum`` given for it), every int inside a tuple / list field (hidden layer widths) >= 1.
+
+    Raises:
+        ValueError: the field, its value and the range.
+    """
+    minimum = minimum or {}
+    cls = type(cfg).__name__
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if isinstance(value, bool):
+            continue
+        if isinstance(value, int):
+            low = minimum.get(f.name, 0)
+            if value < low:
+                raise ValueError(f"{cls}.{f.name} must be >= {low}, got {value}")
+        elif isinstance(value, (list, tuple)) and value and all(isinstance(v, int) and not isinstance(v, bool)
+                                                                  for v in value):
+            if min(value) < 1:
+                raise ValueError(f"{cls}.{f.name} holds layer widths, each must be >= 1, got {list(value)}")
 
 
 def config_to_dict(cfg: Any) -> dict:

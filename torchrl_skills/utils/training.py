@@ -45,7 +45,7 @@ from torchrl_skills import keys
 from torchrl_skills.utils import distributed
 from torchrl_skills.utils.checkpoint import (check_device, latest_checkpoint, apply_checkpoint, read_checkpoint,
                                             resume_checkpoint, save_checkpoint, set_rng_state)
-from torchrl_skills.utils.config import config_to_dict, save_config
+from torchrl_skills.utils.config import check_numbers, config_to_dict, save_config
 from torchrl_skills.utils.run import NullLogger, progress, seed_everything
 
 __all__ = [
@@ -369,8 +369,13 @@ class OptimConfig:
             raise ValueError(f"optim.num_threads must be >= 0 (0 = default), got {self.num_threads}")
         if self.epochs < 0:
             raise ValueError(f"optim.epochs must be >= 0, got {self.epochs}")
-        if self.lr <= 0:
-            raise ValueError(f"optim.lr must be > 0, got {self.lr}")
+        if not self.lr > 0 or not math.isfinite(self.lr):
+            raise ValueError(f"optim.lr must be a finite number > 0, got {self.lr}")
+        for name in ("weight_decay", "grad_clip", "early_stop_min_delta"):
+            if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
+                raise ValueError(f"optim.{name} must be a finite number >= 0, got {getattr(self, name)}")
+        if self.early_stop_patience < 0:
+            raise ValueError(f"optim.early_stop_patience must be >= 0 (0 = off), got {self.early_stop_patience}")
         if self.checkpoint_every < 1:
             raise ValueError(f"optim.checkpoint_every must be >= 1, got {self.checkpoint_every}")
 
@@ -813,8 +818,13 @@ def start_run(cfg, *, optim: OptimConfig | None = None, run_dir: str | os.PathLi
     if run_dir.is_file():
         raise ValueError(f"run directory {run_dir} is a file; pass log.run_dir=<a directory>")
     fresh = bool(getattr(getattr(cfg, "log", None), "fresh", False))
+    check_numbers(cfg)  # a NaN in any field (used by this model or not) is a mistake, not a setting
     check_config_devices(cfg)
     distributed.init_distributed(optim.device)  # under torchrun: join the process group; rank 0 writes below
+    if distributed.is_main():  # one process per run directory (a second one is refused before it writes anything)
+        from torchrl_skills.utils.lock import lock_run_dir
+
+        lock_run_dir(run_dir)
     if fresh and (run_dir / "checkpoints").is_dir() and distributed.is_main():
         import shutil
 
@@ -849,9 +859,9 @@ def check_config_devices(cfg, prefix: str = "") -> None:
             check_config_devices(value, f"{prefix}{f.name}.")
 
 
-#: config fields a rerun may change without starting over: where and how it logs, threads, and (upwards only)
-#: the number of epochs, which extends the run
-RERUN_MAY_CHANGE = ("log.backend", "log.project", "log.fresh", "optim.num_threads", "optim.epochs")
+#: config fields a rerun may change without starting over: where and how it logs, threads, the run directory's
+#: own path (a copied or moved run directory resumes), and (upwards only) the number of epochs, which extends the run
+RERUN_MAY_CHANGE = ("log.backend", "log.project", "log.fresh", "log.run_dir", "optim.num_threads", "optim.epochs")
 
 
 def _flatten(d: Mapping, prefix: str = "") -> dict:
@@ -876,12 +886,21 @@ def check_rerun_config(cfg, run_dir: str | os.PathLike) -> None:
     """
     run_dir = Path(run_dir)
     saved = run_dir / "config.json"
-    if not saved.is_file() or not (run_dir / "checkpoints").is_dir() or not any((run_dir / "checkpoints").iterdir()):
+    ckpts = run_dir / "checkpoints"
+    if not ckpts.is_dir() or not any(ckpts.glob("ckpt_*.pt")):
         return
     try:
-        old = _flatten(json.loads(saved.read_text()))
-    except json.JSONDecodeError:
-        return  # an unreadable config cannot be compared; the checkpoints' own checks still apply
+        raw = json.loads(saved.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        what = "is missing" if not saved.exists() else f"cannot be read ({type(err).__name__})"
+        raise ValueError(
+            f"{run_dir} holds checkpoints but its config.json {what}, so a rerun cannot tell whether they were made "
+            "with this config (it would resume the old weights under the new settings). Restore config.json, pass "
+            "log.fresh=true to start over, or use another log.run_dir=...") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{saved} is not a config (a JSON object); restore it, pass log.fresh=true to start over, or "
+                         "use another log.run_dir=...")
+    old = _flatten(raw)
     new = _flatten(config_to_dict(cfg))
     diffs = []
     for key in sorted(set(old) & set(new)):  # a field added or removed since then is not a change of the run
