@@ -222,6 +222,9 @@ def main(argv=None) -> int:
     parser.add_argument("--nproc", type=int, default=1,
                         help=f"train in N processes (torchrun, DDP; jobs: {', '.join(DDP_JOBS)})")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. seed=1 (see <job> --help)")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--add-checksums" in argv:  # verify's one flag (argparse would take it for an unknown option)
+        argv = [a for a in argv if a != "--add-checksums"] + ["add_checksums=true"]
     args = parser.parse_intermixed_args(argv)
     presets = args.preset or ["cpu"]
     if len(presets) > 1:
@@ -239,7 +242,7 @@ def main(argv=None) -> int:
         except ValueError as err:
             parser.error(str(err))
         return 0
-    if args.job == "verify":  # `torchrl-skills verify DIR [DIR ...]`: bare arguments are dataset directories
+    if args.job == "verify":  # `torchrl-skills verify [--add-checksums] DIR [DIR ...]`: bare arguments are datasets
         bare = [o for o in args.overrides if "=" not in o]
         if bare:
             args.overrides = [o for o in args.overrides if "=" in o] + ["paths=[" + ",".join(bare) + "]"]

@@ -92,8 +92,12 @@ def test_import_libero_many_files_language_fallback(tmp_path):
     a = tmp_path / "LIVING_ROOM_SCENE2_put_the_bowl_on_the_plate_demo.hdf5"
     b = tmp_path / "STUDY_SCENE1_pick_up_the_book_demo.hdf5"
     write_libero_hdf5(a, 2, image_size=8, language="put the bowl on the plate")
-    write_libero_hdf5(b, 2, image_size=8, language="")  # empty instruction -> from the file name
-    ds = import_libero([a, b], tmp_path / "ds")
+    write_libero_hdf5(b, 2, image_size=8, language="")  # empty instruction -> from the file name, when asked
+    with pytest.raises(ValueError, match=r"STUDY_SCENE1_pick_up_the_book_demo.hdf5: problem_info\['language_instruction'\] "
+                                         r"is '', not a text.*language_from_filename=True"):
+        import_libero([a, b], tmp_path / "ds")
+    assert not (tmp_path / "ds").exists()
+    ds = import_libero([a, b], tmp_path / "ds", language_from_filename=True)
     assert [t["language"] for t in ds.tasks.values()] == ["put the bowl on the plate", "pick up the book"]
     assert ds.episode_task_ids == [0, 0, 1, 1]
     assert ds.filter(tasks=["STUDY_SCENE1_pick_up_the_book"]).episode_ids == [2, 3]
@@ -324,6 +328,9 @@ def test_error_raw_robomimic_file_without_obs(tmp_path):
     with h5py.File(path, "a") as f:
         f.create_dataset("data/demo_0/obs/robot0_joint_pos", data=np.zeros((3, 7)))
         f.create_dataset("data/demo_0/obs/robot0_gripper_qpos", data=np.zeros((3, 2)))
-    ds = import_robomimic(path, tmp_path / "out", image_keys=(), object_key=None)
+    with pytest.raises(KeyError, match=r"demo.hdf5: data/demo_0 has no 'rewards'.*pass success=True"):
+        import_robomimic(path, tmp_path / "out", image_keys=(), object_key=None)
+    ds = import_robomimic(path, tmp_path / "out", image_keys=(), object_key=None, success=True)
+    assert ds.episode_success == [True]
     assert ds.metadata["source"]["attrs"][0]["repository_version"] == [1, 4]
     assert ds.td[keys.STATE].shape == (3, 9)

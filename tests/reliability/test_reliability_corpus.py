@@ -239,9 +239,21 @@ def verify_accepts_an_intact_dataset(tmp_path):
 
 @case
 def verify_of_a_dataset_without_checksums(tmp_path):
+    """issue 26: a dataset without stored checksums is refused (a flipped byte would pass), with how to add them;
+    add_checksums records them, after which a flipped byte is caught."""
     ds = _ds(tmp_path)
     _edit_meta(ds.root, lambda m: m.pop("checksums"))
-    assert verify(ds.root)["checksums"] == "absent"
+    with pytest.raises(ValueError, match=r"stores no checksums.*verify --add-checksums"):
+        verify(ds.root)
+    assert verify(ds.root, allow_missing_checksums=True)["checksums"] == "absent"
+    assert integrity.add_checksums(ds.root)["added"] is True
+    assert verify(ds.root)["checksums"] == "checked"
+    leaf = _leaf(ds)
+    raw = bytearray(leaf.read_bytes())
+    raw[-1] ^= 0xFF
+    leaf.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="has checksum .* the metadata records"):
+        verify(ds.root)
 
 
 @case

@@ -57,6 +57,7 @@ LIBERO_EXTRA_KEYS = {
 }
 
 _FLIPS = {False: None, None: None, True: "vertical", "vertical": "vertical", "rotate180": "rotate180"}
+_DEMO_NAME = re.compile(r"^demo_?\d+$")
 
 
 def _flip_mode(flip_images) -> str | None:
@@ -128,6 +129,12 @@ def _demo_list(f, path: Path, filter_key: str | None) -> list[str]:
 
     data = f["data"]
     groups = [k for k in data.keys() if isinstance(data[k], h5py.Group)]
+    broken = sorted_demo_names(k for k in groups if _DEMO_NAME.match(k) and "actions" not in data[k])
+    if broken:
+        raise KeyError(f"{path}: data/{broken[0]} has no 'actions' (found: {sorted(data[broken[0]].keys())})"
+                       + (f", nor do {len(broken) - 1} more demo groups ({', '.join(broken[1:4])}"
+                          f"{', ...' if len(broken) > 4 else ''})" if len(broken) > 1 else "")
+                       + "; every data/demo_N group must hold its actions: repair the file, or delete the group")
     demos = [k for k in groups if "actions" in data[k]]
     not_demos = sorted(set(groups) - set(demos))
     if not_demos:
@@ -188,6 +195,45 @@ def _check_image(arr: np.ndarray, where: str) -> None:
         raise ValueError(f"{where} has shape {list(arr.shape)}; expected (T, H, W, 3) uint8 HWC images")
 
 
+def _camera_problem(ds) -> str | None:
+    """Why an obs array that has a per-step shape of 2 or more dims is not a camera we import (uint8, (T, H, W, C)
+    with C 1 or 3), or None when it is one."""
+    shape, dtype = tuple(ds.shape), ds.dtype
+    if len(shape) < 3:
+        return None
+    if len(shape) == 4 and dtype == np.uint8 and shape[-1] in (1, 3):
+        return None
+    if len(shape) == 3:
+        return (f"shape {list(shape)} (T, H, W: one channel without a channel axis?); expected (T, H, W, 3) or "
+                "(T, H, W, 1): add the axis, arr[..., None]")
+    if len(shape) == 4 and shape[1] in (1, 3) and shape[-1] not in (1, 3):
+        return (f"shape {list(shape)}, which looks channels-first (T, C, H, W); expected channels-last (T, H, W, C): "
+                "arr.transpose(0, 2, 3, 1)")
+    if len(shape) == 4 and shape[-1] not in (1, 3):
+        return (f"{shape[-1]} channels (shape {list(shape)}); expected 1 or 3 (RGB): keep the colour channels, "
+                "e.g. arr[..., :3]")
+    if dtype != np.uint8:
+        return (f"dtype {dtype} (shape {list(shape)}); expected uint8 pixels in [0, 255]: e.g. "
+                "(np.clip(arr, 0, 1) * 255).astype(np.uint8) for float images in [0, 1]")
+    return f"shape {list(shape)}; expected (T, H, W, C) with C 1 or 3"
+
+
+def _check_no_lost_cameras(obs, where: str, used: set, skip) -> None:
+    """Every obs entry that is neither imported nor explicitly skipped (``skip``: names, or ``"*"`` for every
+    camera, as ``image_keys=()`` asks) must be one we would not lose: an image-like array in a layout we do not read
+    (float pixels, 2 or 4 channels, channels-first, no channel axis) is an error naming it, never silently dropped.
+    A valid camera that ``image_keys`` leaves out is the caller's choice."""
+    if skip == "*":
+        return
+    for name in sorted(obs.keys()):
+        if name in used or name in skip:
+            continue
+        problem = _camera_problem(obs[name])
+        if problem is not None:
+            raise ValueError(f"{where}/obs/{name} is an image-like array with {problem}. It would be dropped from "
+                             f"the import; convert it, or pass skip_cameras=[{name!r}] to import without it")
+
+
 def _lowdim(arr: np.ndarray, where: str) -> np.ndarray:
     _check_numeric(arr, where)
     _check_finite(arr, where)
@@ -222,6 +268,7 @@ class _Demo:
 def _read_demo(
     f, path: Path, demo: str, *, image_keys: Mapping[str, Any], state_keys: Sequence[str],
     object_key: str | None, extra_keys: Mapping[str, Any] | None, flip: str | None, hint: dict,
+    skip_cameras: Sequence[str] = (), success: bool | None = None,
 ) -> tuple[TensorDict, list]:
     """Read and check one demo; returns the episode TensorDict and the layout of ``keys.STATE``."""
     g = f["data"][demo]
@@ -277,7 +324,9 @@ def _read_demo(
         td.set((keys.NEXT,) + keys.OBJECT_STATE, new)
     used = set(image_keys) | set(state_keys) | ({object_key} if object_key else set())
     if extra_keys is None:  # every other low-dim obs entry under ("observation", name)
-        extra_keys = {n: (keys.OBSERVATION, n) for n in obs.keys() if n not in used and obs[n].ndim <= 2}
+        extra_keys = {n: (keys.OBSERVATION, n) for n in obs.keys() if n not in used and obs[n].ndim <= 2
+                      and (skip_cameras == "*" or n not in skip_cameras)}
+    _check_no_lost_cameras(obs, d.where, used | set(extra_keys), skip_cameras if skip_cameras == "*" else set(skip_cameras))
     for name, key in extra_keys.items():
         cur, new = lowdim(name, "extra")
         key = key if isinstance(key, tuple) else (key,)
@@ -288,7 +337,15 @@ def _read_demo(
         states = _lowdim(g["states"][()], f"{d.where}/states")
         d.length(states, "states")
         td.set(SIM_STATE, torch.from_numpy(states.astype(np.float64)))
-    rewards = _lowdim(g["rewards"][()], f"{d.where}/rewards") if "rewards" in g else np.zeros((T, 1))
+    if "rewards" in g:
+        rewards = _lowdim(g["rewards"][()], f"{d.where}/rewards")
+    elif success is None:
+        raise KeyError(f"{d.where} has no 'rewards' (found: {sorted(g.keys())}), so whether the demo succeeded cannot "
+                       "be read from the file; pass success=True if these demos are successful (e.g. robomimic's "
+                       "human demos) or success=False")
+    else:  # the caller says: a successful demo ends with reward 1 at its last step
+        rewards = np.zeros((T, 1))
+        rewards[-1] = float(success)
     d.length(rewards, "rewards")
     dones = _lowdim(g["dones"][()], f"{d.where}/dones") if "dones" in g else np.zeros((T, 1))
     d.length(dones, "dones")
@@ -356,7 +413,7 @@ def _atomic_import(root: Path, overwrite: bool, build) -> DemoDataset:
 
 def _import(
     fmt: str, paths: list[Path], root, *, image_keys, state_keys, object_key, extra_keys, filter_key, flip_images,
-    task, language, metadata, overwrite, hint, task_language,
+    task, language, metadata, overwrite, hint, task_language, skip_cameras=(), success=None,
 ) -> DemoDataset:
     flip = _flip_mode(flip_images)
     image_keys = dict(image_keys)
@@ -370,6 +427,7 @@ def _import(
         layout = None
         # no `with`: a failed import deletes tmp, so the writer's "resume it" advice would point nowhere
         writer = DemoWriter(tmp, metadata={**dict(metadata or {}), "source": source})
+        first = None  # the demo whose layout the dataset takes
         for fi, path in enumerate(paths):
             f = _open_h5(path)
             demo = None
@@ -384,7 +442,8 @@ def _import(
                 names_to_ep = {}
                 for demo in progress(demos, desc=f"importing {path.name}", disable=True if len(demos) < 50 else None):
                     td, td_layout = _read_demo(f, path, demo, image_keys=image_keys, state_keys=state_keys,
-                                    object_key=object_key, extra_keys=extra_keys, flip=flip, hint=hint)
+                                               object_key=object_key, extra_keys=extra_keys, flip=flip, hint=hint,
+                                               skip_cameras=skip_cameras, success=success)
                     layout = layout or td_layout
                     dattrs = f["data"][demo].attrs
                     t = task if task is not None else (_as_str(dattrs["task"]) if "task" in dattrs else file_task)
@@ -393,9 +452,14 @@ def _import(
                     try:
                         ep = writer.add_episode(td, task=t, language=lang)
                     except (ValueError, TypeError, KeyError) as err:
-                        # the writer names its hidden temporary directory: name the user's file and demo
+                        # the writer names its hidden temporary directory: name the user's file and demo, and the
+                        # demo the dataset's layout came from (either of the two may be the odd one)
                         msg = str(err.args[0] if err.args else err).replace(f"{tmp}: ", "").replace(str(tmp), str(root))
+                        msg = re.sub(r"^episode \d+ ", "", msg)
+                        if first is not None and ("differ" in msg or "the dataset stores" in msg):
+                            msg += f" (the dataset's layout is that of the first demo imported, {first[0]}: data/{first[1]})"
                         raise type(err)(f"{path}: data/{demo}: {msg}") from err
+                    first = first or (path, demo)
                     names_to_ep[demo] = ep
                     source["demos"].append([fi, demo])
                 if "mask" in f:
@@ -458,6 +522,8 @@ def import_robomimic(
     language: str | None = None,
     metadata: Mapping[str, Any] | None = None,
     overwrite: bool = False,
+    skip_cameras: Sequence[str] = (),
+    success: bool | None = None,
 ) -> DemoDataset:
     """Import robomimic HDF5 file(s) into a demo dataset at ``root``.
 
@@ -483,6 +549,11 @@ def import_robomimic(
         language: instruction. Defaults to the demo's ``language`` attribute, else the task name.
         metadata: extra metadata stored with the dataset.
         overwrite: replace an existing dataset at ``root``.
+        skip_cameras: obs names of image-like arrays to leave out. Any other image-like array that is not a
+            camera we read (uint8 ``(T, H, W, 1|3)``: not float pixels, 2 or 4 channels, channels-first or without
+            a channel axis) is an error naming it rather than being dropped.
+        success: for demos without ``rewards``: ``True`` / ``False`` says whether they succeeded (the last step
+            then gets reward 1 / 0); ``None`` (default) makes such a demo an error, since its success cannot be read.
 
     Returns:
         the opened :class:`~torchrl_skills.data.DemoDataset`. ``("next", obs)`` come from ``next_obs`` (low-dim
@@ -502,6 +573,7 @@ def import_robomimic(
         >>> ds.num_episodes, ds.td[keys.IMAGE].shape[1:], ds.td[keys.STATE].shape[1:], ds.tasks[0]["name"]
         (2, torch.Size([3, 8, 8]), torch.Size([9]), 'Lift')
     """
+    no_cameras = image_keys is not None and len(image_keys) == 0  # image_keys=(): every camera dropped, on purpose
     if image_keys is None:
         image_keys = infer_robomimic_image_keys(_paths(path)[0])
     elif not isinstance(image_keys, Mapping):
@@ -531,6 +603,7 @@ def import_robomimic(
         state_keys=ROBOMIMIC_STATE_KEYS if state_keys is None else state_keys, object_key=object_key,
         extra_keys=extra_keys, filter_key=filter_key, flip_images=flip_images, task=task, language=language,
         metadata=metadata, overwrite=overwrite, hint=hint, task_language=task_language,
+        skip_cameras="*" if no_cameras else tuple(skip_cameras), success=success,
     )
 
 
@@ -553,6 +626,8 @@ def import_libero(
     language: str | None = None,
     metadata: Mapping[str, Any] | None = None,
     overwrite: bool = False,
+    language_from_filename: bool = False,
+    skip_cameras: Sequence[str] = (),
 ) -> DemoDataset:
     """Import LIBERO HDF5 file(s) (``libero_90/<TASK>_demo.hdf5``) into a demo dataset at ``root``.
 
@@ -574,10 +649,14 @@ def import_libero(
         flip_images: LIBERO stores images upside down. ``True`` (default, = ``"vertical"``) flips the rows, as
             ``torchrl_skills.envs`` renders; ``"rotate180"`` matches torchrl's ``LiberoEnv``; ``False`` keeps raw.
         task: task name. Defaults to the file name without ``_demo``.
-        language: instruction. Defaults to ``problem_info["language_instruction"]``, else the file name without
-            its ``SCENEn_`` prefix, ``_`` → space.
+        language: instruction. Defaults to ``problem_info["language_instruction"]`` (a file without a text there is
+            an error, unless ``language_from_filename``).
         metadata: extra metadata stored with the dataset.
         overwrite: replace an existing dataset at ``root``.
+        language_from_filename: a file without ``problem_info["language_instruction"]`` gets the file name
+            without its ``SCENEn_`` prefix, ``_`` → space (LIBERO's own naming), instead of an error.
+        skip_cameras: obs names of image-like arrays to leave out (any other one that is not a camera we read is an
+            error naming it, see :func:`import_robomimic`).
 
     Returns:
         the opened :class:`~torchrl_skills.data.DemoDataset`.
@@ -612,13 +691,21 @@ def import_libero(
             except (json.JSONDecodeError, AttributeError):
                 raise ValueError(f"{path}: data attrs 'problem_info' is not a JSON object") from None
         name = re.sub(r"_demo$", "", path.stem)
-        return name, (lang.strip() if isinstance(lang, str) and lang.strip() else _libero_language_from_name(path))
+        if isinstance(lang, str) and lang.strip():
+            return name, lang.strip()
+        if language is not None or language_from_filename:
+            return name, _libero_language_from_name(path)  # (an explicit language= wins later)
+        found = ("no data attrs 'problem_info'" if info is None else
+                 f"problem_info['language_instruction'] is {lang!r}, not a text")
+        raise ValueError(f"{path}: {found}, so the task's instruction cannot be read from the file; pass language=... "
+                         "or language_from_filename=True (the file name without its SCENEn_ prefix)")
 
     return _import(
         "libero", _paths(path), root, image_keys=LIBERO_IMAGE_KEYS if image_keys is None else image_keys,
         state_keys=LIBERO_STATE_KEYS if state_keys is None else state_keys, object_key=None,
         extra_keys=extra_keys, filter_key=None, flip_images=flip_images, task=task, language=language,
         metadata=metadata, overwrite=overwrite, hint=hint, task_language=task_language,
+        skip_cameras=tuple(skip_cameras),
     )
 
 

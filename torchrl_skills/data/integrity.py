@@ -37,6 +37,7 @@ from pathlib import Path
 import torch
 
 __all__ = ["leaf_path", "leaf_nbytes", "check_leaves", "check_loaded", "load_checked", "checksum_file", "storage_checksums",
+           "add_checksums",
            "verify", "check_free_space", "CHECKSUM_ALGORITHM"]
 
 #: the hash of the per-leaf checksums (metadata ``checksums``)
@@ -160,15 +161,29 @@ def storage_checksums(directory: str | os.PathLike, schema: dict) -> dict:
     return {key: checksum_file(leaf_path(directory, key)) for key in sorted(schema)}
 
 
-def verify(root: str | os.PathLike) -> dict:
+def _leaf_checksum(root, storage: Path, key: str) -> str:
+    """``checksum_file`` of one leaf; a leaf that cannot be read is one line naming it."""
+    path = leaf_path(storage, key)
+    try:
+        return checksum_file(path)
+    except OSError as err:
+        raise ValueError(f"{root}: leaf {key!r} ({path}) cannot be read: {err.strerror or err}; check the file's "
+                         "permissions and the disk, or rebuild the dataset") from None
+
+
+def verify(root: str | os.PathLike, *, allow_missing_checksums: bool = False) -> dict:
     """Check a complete dataset in full: structure (as ``open`` does) and every leaf's checksum.
 
+    Keyword Args:
+        allow_missing_checksums: accept a dataset written before checksums existed with the structural checks only
+            (``"checksums": "absent"``) instead of refusing it: its bytes cannot be checked.
+
     Returns:
-        ``{"ok": True, "root", "leaves", "bytes", "seconds", "checksums": "checked" | "absent"}``; datasets written
-        before checksums existed report ``"absent"`` and get the structural checks only.
+        ``{"ok": True, "root", "leaves", "bytes", "seconds", "checksums": "checked" | "absent"}``.
 
     Raises:
-        ValueError: an incomplete dataset, a structural mismatch, or a leaf whose checksum differs (named).
+        ValueError: an incomplete dataset, a structural mismatch, a leaf whose checksum differs or that cannot be
+            read (named), or no stored checksums (unless ``allow_missing_checksums``; :func:`add_checksums` adds them).
         FileNotFoundError: no dataset at ``root``.
     """
     from torchrl_skills.data.dataset import DemoDataset
@@ -188,7 +203,7 @@ def verify(root: str | os.PathLike) -> dict:
                              f"{CHECKSUM_ALGORITHM!r}")
         for key in sorted(schema):
             want = stored["leaves"].get(key)
-            got = checksum_file(leaf_path(storage, key))
+            got = _leaf_checksum(root, storage, key)
             if want != got:
                 raise ValueError(
                     f"{root}: leaf {key!r} ({leaf_path(storage, key)}) has checksum {got}, the metadata records "
@@ -196,8 +211,33 @@ def verify(root: str | os.PathLike) -> dict:
                     "rebuild the dataset"
                 )
         status = "checked"
+    elif not allow_missing_checksums:
+        raise ValueError(f"{root}: the dataset stores no checksums (it was written before they existed), so its "
+                         "content cannot be checked. Record the current content as the reference with "
+                         f"`torchrl-skills verify --add-checksums {root}` (or add_checksums()), once you trust it")
     return {"ok": True, "root": str(root), "leaves": len(schema), "bytes": nbytes, "episodes": ds.num_episodes,
             "steps": ds.num_steps, "checksums": status, "seconds": time.perf_counter() - t0}
+
+
+def add_checksums(root: str | os.PathLike) -> dict:
+    """Record the per-leaf checksums of a complete dataset that has none (written before they existed), after its
+    structural checks; the metadata is rewritten atomically. A dataset that has them is left alone.
+
+    Returns:
+        ``{"root", "leaves", "added": bool}``.
+    """
+    from torchrl_skills.data.dataset import DemoDataset
+    from torchrl_skills.data.writer import METADATA_FILE, STORAGE_DIR, write_json_atomic
+
+    ds = DemoDataset.open(root)
+    meta = dict(ds.metadata)
+    if meta.get("checksums"):
+        return {"root": str(root), "leaves": len(meta["schema"]), "added": False}
+    storage = Path(root) / STORAGE_DIR
+    meta["checksums"] = {"algorithm": CHECKSUM_ALGORITHM,
+                         "leaves": {k: _leaf_checksum(root, storage, k) for k in sorted(meta["schema"])}}
+    write_json_atomic(Path(root) / METADATA_FILE, meta)
+    return {"root": str(root), "leaves": len(meta["schema"]), "added": True}
 
 
 def check_free_space(directory: str | os.PathLike, nbytes: int, *, what: str = "write") -> None:
