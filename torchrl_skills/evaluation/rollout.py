@@ -47,7 +47,8 @@ from tensordict.nn import InteractionType, set_interaction_type
 
 from torchrl_skills import keys
 
-__all__ = ["RolloutResult", "EvaluationAborted", "FAULT_REASONS", "rollout_episodes", "frames_to_uint8_hwc", "write_gif", "write_png_strip"]
+__all__ = ["RolloutResult", "EvaluationAborted", "PolicyOutputError", "FAULT_REASONS", "rollout_episodes", "frames_to_uint8_hwc",
+           "write_gif", "write_png_strip"]
 
 log = logging.getLogger(__name__)
 
@@ -125,15 +126,22 @@ def _nonfinite_leaf(td: TensorDictBase):
     return None
 
 
+class PolicyOutputError(ValueError):
+    """The policy's output cannot be an action for this env (no action entry, or the wrong shape): a bug of the
+    policy, which stops the evaluation with one error instead of failing every episode as a fault."""
+
+
 class _GuardedPolicy(torch.nn.Module):
-    """Calls the policy, turning its faults and non-finite inputs / actions into :class:`_EpisodeFault`.
+    """Calls the policy, turning its faults and non-finite inputs / actions into :class:`_EpisodeFault`; an output
+    that is not an action for the env (:class:`PolicyOutputError`) is raised as is.
 
     A module, so that ``env.rollout`` still finds the policy's parameters (and device) through it.
     """
 
-    def __init__(self, policy, action_key=keys.ACTION):
+    def __init__(self, policy, action_key=keys.ACTION, action_shape=None):
         super().__init__()
         self.policy, self.action_key, self.steps = policy, action_key, 0
+        self.action_shape = tuple(action_shape) if action_shape is not None else None
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         bad = _nonfinite_leaf(td)
@@ -143,8 +151,16 @@ class _GuardedPolicy(torch.nn.Module):
             out = self.policy(td)
         except Exception as err:  # noqa: BLE001 - any policy failure ends only its episode
             raise _EpisodeFault("policy_error", f"{type(err).__name__}: {err}") from err
-        action = out.get(self.action_key, None)
-        if isinstance(action, torch.Tensor) and action.is_floating_point() and not torch.isfinite(action).all():
+        action = out.get(self.action_key, None) if isinstance(out, TensorDictBase) else None
+        if not isinstance(action, torch.Tensor):
+            found = sorted(map(str, out.keys(True, True)))[:12] if isinstance(out, TensorDictBase) else type(out).__name__
+            raise PolicyOutputError(
+                f"the policy wrote no {self.action_key!r} entry (its output holds: {found}); a policy must set the "
+                "env's action key (e.g. TensorDictModule(..., out_keys=['action']))")
+        if self.action_shape is not None and tuple(action.shape) != self.action_shape:
+            raise PolicyOutputError(f"the policy's action has shape {list(action.shape)}, the env takes "
+                                    f"{list(self.action_shape)} (its action_spec); fix the policy's output size")
+        if action.is_floating_point() and not torch.isfinite(action).all():
             raise _EpisodeFault("nan_action", f"non-finite action at step {self.steps} (not sent to the simulator)")
         self.steps += 1
         return out
@@ -419,7 +435,11 @@ def rollout_episodes(
                              returns=torch.tensor(returns[:n], dtype=torch.float64))
 
     built, consecutive = [], 0
-    guard = _GuardedPolicy(policy) if policy is not None else None
+    try:
+        action_shape = tuple(env.action_spec.shape)
+    except (AttributeError, KeyError, NotImplementedError):
+        action_shape = None
+    guard = _GuardedPolicy(policy, action_shape=action_shape) if policy is not None else None
     caller_rng = torch.get_rng_state() if episode_seeds is not None else None
     try:
         with torch.no_grad(), set_interaction_type(interaction):
@@ -444,6 +464,8 @@ def rollout_episodes(
                             break_when_all_done=bool(batch),
                             auto_cast_to_device=True,
                         )
+                except PolicyOutputError:  # a policy bug, not a fault of one episode: one error for the run
+                    raise
                 except Exception as err:  # noqa: BLE001 - a fault ends this round's episodes only
                     reason = err.reason if isinstance(err, _EpisodeFault) else "sim_error"
                     message = str(err) if isinstance(err, _EpisodeFault) else f"{type(err).__name__}: {err}"
