@@ -937,6 +937,359 @@ def cli_inf_noise_is_one_line_and_leaves_nothing(tmp_path, capsys):
     assert err.value.code == 2 and not (tmp_path / "demos").exists()
 
 
+# ------------------------------------------------------------------------------------------------ round 3 (issue 26)
+# Each class of the round-3 corpus: silent data loss in the importers, configs that cannot be right, verify passing
+# what it has not checked, checkpoints loaded unchecked, run directories shared or left behind, a policy bug taken for
+# simulator faults. Every case failed (a silent result or a crash) before the fixes.
+def _add_camera(path, name, arr):
+    def fn(f):
+        for demo in ("demo_0", "demo_1"):
+            f.create_dataset(f"data/{demo}/obs/{name}", data=arr)
+    _edit_h5(path, fn)
+
+
+_T = 12  # write_robomimic_hdf5's default episode length in these cases
+
+
+def _camera_case(tmp_path, arr, match):
+    p = _h5(tmp_path, lengths=[_T, _T])
+    _add_camera(p, "side_image", arr)
+    with pytest.raises(ValueError, match=match):
+        import_robomimic(p, tmp_path / "imported")
+    assert not (tmp_path / "imported").exists()
+    # the explicit opt-out imports without it
+    ds = import_robomimic(p, tmp_path / "imported", skip_cameras=["side_image"])
+    assert ds.num_episodes == 2 and ("observation", "side_image") not in ds.td.keys(True, True)
+
+
+@case
+def hdf5_float32_camera_is_not_dropped_silently(tmp_path):
+    _camera_case(tmp_path, np.random.rand(_T, 8, 8, 3).astype(np.float32),
+                 r"lift.hdf5: data/demo_0/obs/side_image is an image-like array with dtype float32.*skip_cameras")
+
+
+@case
+def hdf5_two_channel_camera_is_not_dropped_silently(tmp_path):
+    _camera_case(tmp_path, np.zeros((_T, 8, 8, 2), np.uint8), r"data/demo_0/obs/side_image .* 2 channels")
+
+
+@case
+def hdf5_rgba_camera_is_not_dropped_silently(tmp_path):
+    _camera_case(tmp_path, np.zeros((_T, 8, 8, 4), np.uint8), r"data/demo_0/obs/side_image .* 4 channels")
+
+
+@case
+def hdf5_channels_first_camera_is_not_dropped_silently(tmp_path):
+    _camera_case(tmp_path, np.zeros((_T, 3, 8, 8), np.uint8), r"side_image .* looks channels-first.*transpose")
+
+
+@case
+def hdf5_camera_without_channel_axis_is_not_dropped_silently(tmp_path):
+    _camera_case(tmp_path, np.zeros((_T, 8, 8), np.uint8), r"side_image .* \(T, H, W: one channel without a channel axis")
+
+
+@case
+def hdf5_low_dim_import_may_drop_every_camera_on_purpose(tmp_path):
+    p = _h5(tmp_path, lengths=[_T, _T])
+    _add_camera(p, "side_image", np.zeros((_T, 3, 8, 8), np.float32))
+    ds = import_robomimic(p, tmp_path / "imported", image_keys=())
+    assert keys.IMAGE not in ds.td.keys(True, True)
+
+
+@case
+def hdf5_demo_without_actions_is_an_error(tmp_path):
+    p = _h5(tmp_path, masks={"train": ["demo_0", "demo_1"]})
+    _edit_h5(p, lambda f: f["data/demo_1"].__delitem__("actions"))
+    # not "mask/train lists demos that are not in data/": the missing actions are the fault, named
+    with pytest.raises(KeyError, match=r"lift.hdf5: data/demo_1 has no 'actions'"):
+        _import(p, tmp_path)
+
+
+@case
+def hdf5_robomimic_without_rewards_needs_success(tmp_path):
+    p = _h5(tmp_path)
+    _edit_h5(p, lambda f: [f[f"data/{d}"].__delitem__("rewards") for d in ("demo_0", "demo_1")])
+    with pytest.raises(KeyError, match=r"data/demo_0 has no 'rewards'.*pass success=True"):
+        _import(p, tmp_path)
+    assert _import(p, tmp_path, success=True).episode_success == [True, True]
+
+
+@case
+def hdf5_error_names_the_demo_the_layout_came_from(tmp_path):
+    p = _h5(tmp_path)
+    _rewrite(p, "data/demo_0/obs/agentview_image", lambda a: np.zeros((a.shape[0], 6, 6, 3), np.uint8))
+    with pytest.raises(ValueError, match=r"data/demo_1: .*the first demo imported, .*data/demo_0"):
+        _import(p, tmp_path)
+
+
+def _libero_file(tmp_path, **kw):
+    from torchrl_skills.testing import write_libero_hdf5
+
+    p = tmp_path / "KITCHEN_SCENE1_open_the_drawer_demo.hdf5"
+    write_libero_hdf5(p, 2, image_size=8, **kw)
+    return p
+
+
+@case
+def libero_without_problem_info_needs_a_language(tmp_path):
+    from torchrl_skills.data import import_libero
+
+    p = _libero_file(tmp_path)
+    _edit_h5(p, lambda f: f["data"].attrs.__delitem__("problem_info"))
+    with pytest.raises(ValueError, match=r"open_the_drawer_demo.hdf5: no data attrs 'problem_info'.*language="):
+        import_libero(p, tmp_path / "ds")
+    assert import_libero(p, tmp_path / "ds", language="open it").tasks[0]["language"] == "open it"
+
+
+@case
+def libero_with_a_non_string_language_needs_a_language(tmp_path):
+    from torchrl_skills.data import import_libero
+
+    p = _libero_file(tmp_path)
+    _edit_h5(p, lambda f: f["data"].attrs.__setitem__("problem_info", json.dumps({"language_instruction": 7})))
+    with pytest.raises(ValueError, match=r"problem_info\['language_instruction'\] is 7, not a text"):
+        import_libero(p, tmp_path / "ds")
+    ds = import_libero(p, tmp_path / "ds", language_from_filename=True)
+    assert ds.tasks[0]["language"] == "open the drawer"
+
+
+@case
+def config_nan_learning_rate_is_refused(tmp_path):
+    from torchrl_skills.recipes.cli import make_config
+
+    with pytest.raises(ValueError, match=r"optim.lr=nan.*finite"):
+        make_config("train-bc", "smoke", ["optim.lr=nan"])
+    from torchrl_skills.utils.training import OptimConfig
+
+    with pytest.raises(ValueError, match=r"optim.lr must be a finite number > 0, got nan"):
+        OptimConfig(lr=float("nan"))
+
+
+@case
+def config_negative_size_in_an_unused_field_is_refused(tmp_path):
+    from torchrl_skills.recipes.cli import make_config
+
+    # the Markov subpolicy does not use lstm_hidden, and the model has no cameras: both are still checked
+    with pytest.raises(ValueError, match=r"SkillModelConfig.lstm_hidden must be >= 0, got -5"):
+        make_config("pretrain-skills", "smoke", ["model.lstm_hidden=-5"])
+    with pytest.raises(ValueError, match=r"SkillModelConfig.q_head_hidden holds layer widths, each must be >= 1"):
+        make_config("pretrain-skills", "smoke", ["model.q_head_hidden=[16,-1]"])
+    with pytest.raises(ValueError, match=r"BCModelConfig.camera_dim must be >= 0, got -2"):
+        make_config("train-bc", "smoke", ["model.camera_dim=-2"])
+
+
+@case
+def cli_two_presets_are_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as err:
+        _cli(["train-bc", "--preset", "smoke", "--preset", "paper", f"log.run_dir={tmp_path / 'run'}"], capsys)
+    assert err.value.code == 2 and not (tmp_path / "run").exists()
+
+
+@case
+def cli_verify_of_an_unreadable_leaf_is_one_line(tmp_path, capsys):
+    if os.geteuid() == 0:  # root reads anything: make the leaf a directory instead, which no one can read as a file
+        ds = _ds(tmp_path)
+        leaf = _leaf(ds)
+        data = leaf.read_bytes()
+        leaf.unlink()
+        leaf.mkdir()
+        (leaf / "x").write_bytes(data)
+        from torchrl_skills.data.integrity import _leaf_checksum
+
+        with pytest.raises(ValueError, match=r"leaf 'action' .* cannot be read"):
+            _leaf_checksum(ds.root, ds.root / "storage", "action")
+        return
+    ds = _ds(tmp_path)
+    _leaf(ds).chmod(0)
+    rc, err = _cli(["verify", str(ds.root)], capsys)
+    assert rc == 2 and len(err) == 1 and "cannot be read" in err[0]
+
+
+@case
+def cli_verify_add_checksums(tmp_path, capsys):
+    ds = _ds(tmp_path)
+    _edit_meta(ds.root, lambda m: m.pop("checksums"))
+    rc, err = _cli(["verify", str(ds.root)], capsys)
+    assert rc == 2 and len(err) == 1 and "verify --add-checksums" in err[0]
+    from torchrl_skills.recipes.cli import main as cli_main
+
+    assert cli_main(["verify", "--add-checksums", str(ds.root)]) == 0
+    assert json.loads(capsys.readouterr().out)["datasets"][0]["checksums_added"] is True
+
+
+@case
+def checkpoint_with_flipped_bytes_is_refused_and_resume_falls_back(tmp_path, caplog):
+    """torch does not check the zip CRCs: 64 flipped bytes inside a tensor used to load silently."""
+    net, _ = _net_ckpt(tmp_path, "ckpt_0001.pt")
+    _, latest = _net_ckpt(tmp_path, "ckpt_0002.pt")
+    raw = bytearray(latest.read_bytes())
+    start = raw.find(b"data/0") + 200  # inside the first tensor's storage record
+    for i in range(start, start + 64):
+        raw[i] ^= 0xFF
+    latest.write_bytes(bytes(raw))
+    with pytest.raises(CorruptCheckpointError, match=r"ckpt_0002.pt: corrupt checkpoint"):
+        load_checkpoint(latest, {"model": net})
+    with caplog.at_level(logging.WARNING):
+        path, state = resume_checkpoint(tmp_path / "ck", {"model": net})
+    assert path.name == "ckpt_0001.pt" and state["epoch"] == 1
+    assert "falling back to" in caplog.text and "ckpt_0001.pt" in caplog.text and "ckpt_0002.pt" in caplog.text
+
+
+def _bc_run(tmp_path, **kw):
+    from torchrl_skills.recipes import train_bc
+    from torchrl_skills.testing import write_multitask_demos
+
+    root = tmp_path / "demos"
+    if not root.exists():
+        write_multitask_demos(root, per_task=1)
+    cfg = train_bc.smoke()
+    cfg.data.root, cfg.log.run_dir = str(root), str(kw.pop("run_dir", tmp_path / "run"))
+    for k, v in kw.items():
+        setattr(cfg.optim, k, v)
+    return train_bc, cfg
+
+
+@case
+def rerun_with_deleted_or_truncated_config_is_refused(tmp_path):
+    train_bc, cfg = _bc_run(tmp_path)
+    train_bc.main(cfg)
+    run = Path(cfg.log.run_dir)
+    (run / "config.json").write_text('{"data": {')
+    with pytest.raises(ValueError, match=r"holds checkpoints but its config.json cannot be read"):
+        train_bc.main(cfg)
+    assert (run / "config.json").read_text() == '{"data": {'  # not rewritten
+    (run / "config.json").unlink()
+    with pytest.raises(ValueError, match=r"holds checkpoints but its config.json is missing"):
+        train_bc.main(cfg)
+    assert not (run / "config.json").exists()
+
+
+@case
+def checkpoint_write_into_a_full_disk_is_one_line_and_leaves_no_temp(tmp_path, monkeypatch):
+    net = torch.nn.Linear(2, 2)
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", full)
+    with pytest.raises(OSError, match=r"no space left to write the checkpoint .*ckpt_0001.pt .*rerun") as err:
+        save_checkpoint(tmp_path / "ck" / "ckpt_0001.pt", {"model": net})
+    assert err.value.errno == errno.ENOSPC and "\n" not in str(err.value)
+    assert list((tmp_path / "ck").iterdir()) == []
+
+
+@case
+def second_process_on_one_run_dir_is_refused(tmp_path):
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    from torchrl_skills.utils.lock import lock_run_dir, unlock_run_dir
+
+    lock_run_dir(run)  # this process holds it, as a running job would
+    try:
+        code = ("from torchrl_skills.utils.lock import lock_run_dir\n"
+                f"lock_run_dir({str(run)!r})\n")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert proc.returncode != 0 and "RunDirBusyError" in proc.stderr and f"pid {os.getpid()}" in proc.stderr
+    finally:
+        unlock_run_dir(run)
+
+
+@case
+def a_killed_run_leaves_no_stale_lock(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time as _time
+
+    run = tmp_path / "run"
+    code = ("import time\nfrom torchrl_skills.utils.lock import lock_run_dir\n"
+            f"lock_run_dir({str(run)!r})\nprint('locked', flush=True)\ntime.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "locked"
+    from torchrl_skills.utils.lock import RunDirBusyError, lock_run_dir, unlock_run_dir
+
+    with pytest.raises(RunDirBusyError, match=f"pid {proc.pid}"):
+        lock_run_dir(run)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    _time.sleep(0.1)
+    lock_run_dir(run)  # the kernel dropped the dead process's lock: no stale lock to clear by hand
+    unlock_run_dir(run)
+
+
+@case
+def a_moved_run_dir_resumes(tmp_path):
+    train_bc, cfg = _bc_run(tmp_path)
+    first = train_bc.main(cfg)
+    moved = tmp_path / "moved"
+    shutil.move(cfg.log.run_dir, moved)
+    train_bc2, cfg2 = _bc_run(tmp_path, run_dir=moved, epochs=3)
+    out = train_bc2.main(cfg2)
+    assert out["resumed_from"] == first["epochs"] and out["epochs"] == 3
+
+
+@case
+def a_refused_run_leaves_nothing_behind(tmp_path, capsys):
+    from torchrl_skills.testing import write_multitask_demos
+
+    write_multitask_demos(tmp_path / "demos", per_task=1)
+    run = tmp_path / "ft"
+    rc, err = _cli(["train-bc", "--preset", "smoke", "stage=finetune", f"init_from={tmp_path / 'missing'}",
+                    f"data.root={tmp_path / 'demos'}", "data.tasks=[Lift]", f"log.run_dir={run}"], capsys)
+    assert rc == 2 and len(err) == 1 and "no checkpoint at" in err[0]
+    assert not run.exists()
+
+
+@case
+def writer_errors_name_the_users_paths(tmp_path, monkeypatch):
+    from torchrl_skills.data import writer as writer_mod
+
+    real = os.replace
+
+    def refuse(src, dst):
+        if str(dst).endswith("metadata.json"):
+            raise OSError(errno.EACCES, "Permission denied")
+        return real(src, dst)
+
+    monkeypatch.setattr(writer_mod.os, "replace", refuse)
+    with pytest.raises(OSError) as err:
+        writer_mod.write_json_atomic(tmp_path / "metadata.json", {"a": 1})
+    assert str(tmp_path / "metadata.json") in str(err.value) and ".tmp-" not in str(err.value)
+    assert [p.name for p in tmp_path.iterdir()] == []
+
+
+def _tiny_env():
+    from torchrl.envs import ToyVLAEnv
+
+    return ToyVLAEnv()
+
+
+@case
+def policy_without_an_action_is_one_error_for_the_run(tmp_path):
+    from torchrl_skills.evaluation.rollout import PolicyOutputError
+
+    env = _tiny_env()
+    with pytest.raises(PolicyOutputError, match=r"the policy wrote no 'action' entry"):
+        rollout_episodes(env, lambda td: td, 5, max_steps=4)
+
+
+@case
+def policy_with_a_wrong_action_shape_is_one_error_for_the_run(tmp_path):
+    from torchrl_skills.evaluation.rollout import PolicyOutputError
+
+    env = _tiny_env()
+    shape = tuple(env.action_spec.shape)
+
+    def policy(td):
+        td.set("action", torch.zeros(*shape[:-1], shape[-1] + 1))
+        return td
+
+    with pytest.raises(PolicyOutputError, match=r"action has shape .* the env takes"):
+        rollout_episodes(env, policy, 5, max_steps=4)
+
+
 # ------------------------------------------------------------------------------------------------ the tests
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_case(name, tmp_path, request):

@@ -32,8 +32,11 @@ class RunDirBusyError(ValueError):
     """Another live process holds the run directory's lock."""
 
 
-def _key(run_dir) -> str:
-    return str(Path(run_dir).resolve())
+def _key(run_dir) -> tuple:
+    """The directory's identity (device, inode), so that a directory renamed while this process holds it is still
+    recognised as held (a second ``flock`` of the same file from this process would block against the first)."""
+    st = os.stat(run_dir)
+    return st.st_dev, st.st_ino
 
 
 def lock_run_dir(run_dir: str | os.PathLike, *, wait: bool = False, what: str = "run directory") -> None:
@@ -47,11 +50,11 @@ def lock_run_dir(run_dir: str | os.PathLike, *, wait: bool = False, what: str = 
     Raises:
         RunDirBusyError: another process holds it (and ``wait`` is False).
     """
-    key = _key(run_dir)
-    if key in _HELD:
-        return
     path = Path(run_dir)
     path.mkdir(parents=True, exist_ok=True)
+    key = _key(path)
+    if key in _HELD:
+        return
     f = open(path / LOCK_NAME, "a+")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
@@ -70,7 +73,11 @@ def lock_run_dir(run_dir: str | os.PathLike, *, wait: bool = False, what: str = 
 
 def unlock_run_dir(run_dir: str | os.PathLike) -> None:
     """Let go of ``run_dir``'s lock (a no-op when this process does not hold it)."""
-    f = _HELD.pop(_key(run_dir), None)
+    try:
+        key = _key(run_dir)
+    except FileNotFoundError:
+        return
+    f = _HELD.pop(key, None)
     if f is not None:
         fcntl.flock(f, fcntl.LOCK_UN)
         f.close()
