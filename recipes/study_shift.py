@@ -19,6 +19,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +36,7 @@ log = logging.getLogger(__name__)
 _SHIFTS = ("task", "camera", "color", "noise", "morphology")
 _OBJECTIVES = ("vae", "fp", "fp_action", "tcn")
 _MODES = ("frozen", "lpft", "finetune")
-_REFERENCES = ("state", "random_cnn")
+_REFERENCES = ("state", "random_cnn", "scratch_cnn")
 _MODELS = ("smoke", "cpu", "paper")
 
 
@@ -85,8 +86,12 @@ class PretrainConfig:
     lr: float = 1e-3
     #: forward-prediction offset n (Paper B §3)
     horizon: int = 5
-    #: β-VAE KL weight (Paper B gives none)
-    beta: float = 1e-4
+    #: β-VAE KL weight on the per-pixel mean squared error (Paper B gives none). 1e-6, chosen on validation data: at
+    #: 1e-4 the posterior kept 2-6 nats per frame and the frozen probe did worse than a random CNN's
+    beta: float = 1e-6
+    #: encoder seeds per (magnitude, objective): the study's statistical unit (Paper B: 3), independent of the
+    #: dataset seed; seed s is also the random-CNN and scratch references' init s
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     #: steps between held-out-video loss evaluations and encoder snapshots (None: steps / 10)
     eval_every: Optional[int] = None
     #: stop once the held-out loss has not improved by min_delta (relative) for this many evaluations (None: never)
@@ -114,8 +119,13 @@ class PretrainConfig:
                              f"{self.num_candidates}, {self.probe_steps}")
         if self.probe_demos is not None and self.probe_demos < 1:
             raise ValueError(f"pretrain.probe_demos must be >= 1 (or None), got {self.probe_demos}")
-        if self.steps < 1 or self.batch_frames < 2 or self.lr <= 0:
+        if self.steps < 1 or self.batch_frames < 2 or not self.lr > 0:
             raise ValueError(f"pretrain: need steps >= 1, batch_frames >= 2, lr > 0; got {self.steps}, {self.batch_frames}, {self.lr}")
+        self.seeds = [int(x) for x in self.seeds]
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"pretrain.seeds must be distinct encoder seeds (at least one; Paper B: 3), got {self.seeds}")
+        if not self.beta >= 0:
+            raise ValueError(f"pretrain.beta must be >= 0, got {self.beta}")
 
 
 @dataclass
@@ -124,7 +134,9 @@ class BCConfig:
 
     #: adaptation modes of pretrained encoders: frozen, lpft, finetune
     modes: list[str] = field(default_factory=lambda: ["frozen", "lpft"])
-    #: reference policies: state (BC on ground-truth state), random_cnn (BC through a random CNN)
+    #: reference policies: state (BC on the ground-truth state: the oracle), random_cnn (BC on a frozen randomly
+    #: initialised CNN, one cell per init of pretrain.seeds), scratch_cnn (BC training that CNN end to end from its
+    #: random init, finetune_steps at lr_finetune)
     references: list[str] = field(default_factory=lambda: list(_REFERENCES))
     #: downstream demo counts (Paper B: 5, 10, 25, 50, 100)
     demo_counts: list[int] = field(default_factory=lambda: [5, 10, 25, 50, 100])
@@ -189,6 +201,9 @@ class EvalConfig:
     backend: str = "process"
     #: the Ray cluster to join with backend=ray ('' = start a local one)
     ray_address: str = ""
+    #: act with the Gaussian policy's mean (true) instead of sampling it (false: Paper B's Gaussian policy acts by
+    #: sampling)
+    deterministic: bool = False
 
     def __post_init__(self):
         if self.episodes < 1:
@@ -248,7 +263,7 @@ def smoke() -> StudyShiftConfig:
         data=DataConfig(root="runs/data/shift-smoke", num_videos=2, val_demos=1, image_size=32, horizon=12,
                         success_only_demos=False),
         pretrain=PretrainConfig(objectives=["vae"], model="smoke", steps=2, batch_frames=8, probe_steps=2,
-                                num_candidates=2),
+                                num_candidates=2, seeds=[0]),
         bc=BCConfig(demo_counts=[2], hidden=[32, 32], steps=3, batch_size=16,
                     num_checkpoints=2, num_seeds=2, keep_seeds=1),
         eval=EvalConfig(episodes=1, max_steps=12),
@@ -256,21 +271,24 @@ def smoke() -> StudyShiftConfig:
 
 
 def cpu() -> StudyShiftConfig:
-    """One shift in about an hour on a quiet 2-core CPU: 20 videos, 10 demos, β-VAE, 5 seeds (keep 3), 20 rollouts.
+    """One shift in at most about 150 min on a quiet 2-core CPU, replicated at the encoder: 60 videos per
+    magnitude, 3 β-VAE encoders per magnitude (β 1e-6), 5 / 10 / 25 demos, 3 BC seeds per cell (keep 2), 20 sampled
+    rollouts per kept seed.
 
-    * pretraining: at most 1000 steps of 16 frames, held-out loss every 100 steps, stop when it levels off
-      (patience 3), 4 snapshots compared by a frozen probe;
+    * pretraining: at most 600 steps of 16 frames, held-out loss every 100 steps, stop when it levels off
+      (patience 3), 3 snapshots compared by a frozen probe; the random CNN's probe over the same 3 inits is the gate;
+    * references: the oracle state, the random CNN frozen and the same CNN trained end to end (scratch), per init;
     * BC: LP-FT as Kumar et al. define it: 300 probe steps, then 300 steps of everything, batch 32 in both phases;
       selection over the whole run by held-out action MSE;
-    * 10 demos: at 25 every cell reached the ceiling in the first study (docs/results-shift.md), at 5 most failed.
+    * images 84² on robosuite (Lift), 64² on MetaWorld, as Paper B.
     """
     return StudyShiftConfig(
         shift="camera", logger="csv", run_dir="runs/study-shift-cpu",
-        data=DataConfig(root="runs/data/shift-cpu", num_videos=20, val_demos=5, image_size=64),
-        pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=1000, batch_frames=16, eval_every=100,
-                                patience=3, num_candidates=4, probe_steps=300),
-        bc=BCConfig(demo_counts=[10], hidden=[256] * 4, steps=300, batch_size=32, num_checkpoints=3, num_seeds=5,
-                    keep_seeds=3),
+        data=DataConfig(root="runs/data/shift-cpu", num_videos=60, val_demos=5),
+        pretrain=PretrainConfig(objectives=["vae"], model="cpu", steps=600, batch_frames=16, eval_every=100,
+                                patience=3, num_candidates=3, probe_steps=200, seeds=[0, 1, 2], probe_demos=10),
+        bc=BCConfig(demo_counts=[5, 10, 25], hidden=[256] * 4, steps=300, batch_size=32, num_checkpoints=3,
+                    num_seeds=3, keep_seeds=2),
         eval=EvalConfig(episodes=20),
     )
 
@@ -317,6 +335,7 @@ def _fingerprint(cfg: StudyShiftConfig) -> str:
     d["bc"].pop("references", None)
     d["bc"].pop("demo_counts", None)
     d["pretrain"].pop("objectives", None)
+    d["pretrain"].pop("seeds", None)  # more encoder seeds extend the study (each encoder is its own cells)
     if d["pretrain"].get("probe_demos") is None:  # None is what every run before the option did
         d["pretrain"].pop("probe_demos", None)
     for k in ("workers", "backend", "ray_address"):  # where the rollouts run does not change them
@@ -367,13 +386,21 @@ def _run(cfg: StudyShiftConfig) -> dict:
     entries = [image_key, state_key, object_key, action_key]
     timings = {}
 
-    # ---- data: downstream demos + validation demos in the target, videos per magnitude
+    # ---- data: downstream demos + validation demos in the target, videos per magnitude; the dataset cache is
+    # shared by studies, so two runs on one data.root take turns here instead of writing the same files
     t0 = time.perf_counter()
-    success_only = cfg.data.success_only_demos
-    demos = make_target_demos(spec, cfg.data.root, max(cfg.bc.demo_counts), seed=cfg.seed + 1, role="demos",
-                              success_only=success_only)
-    val_ds = make_target_demos(spec, cfg.data.root, cfg.data.val_demos, seed=cfg.seed + 2, role="validation",
-                               success_only=success_only)
+    from torchrl_skills.utils.lock import lock_run_dir, unlock_run_dir
+
+    lock_run_dir(cfg.data.root, wait=True, what="dataset cache")
+    try:
+        success_only = cfg.data.success_only_demos
+        demos = make_target_demos(spec, cfg.data.root, max(cfg.bc.demo_counts), seed=cfg.seed + 1, role="demos",
+                                  success_only=success_only)
+        val_ds = make_target_demos(spec, cfg.data.root, cfg.data.val_demos, seed=cfg.seed + 2, role="validation",
+                                   success_only=success_only)
+        videos = {m: make_shift_dataset(spec, m, cfg.data.root, cfg.data.num_videos, seed=cfg.seed) for m in magnitudes}
+    finally:
+        unlock_run_dir(cfg.data.root)
     val = study.load_steps(val_ds, entries)
     demo_cache: dict = {}
 
@@ -382,20 +409,22 @@ def _run(cfg: StudyShiftConfig) -> dict:
             demo_cache[n] = study.load_steps(demos.first_n(int(n)), entries)
         return demo_cache[n]
 
-    videos = {m: make_shift_dataset(spec, m, cfg.data.root, cfg.data.num_videos, seed=cfg.seed) for m in magnitudes}
     timings["data_s"] = time.perf_counter() - t0
+    log.info("study %s: stage 1/3 data ready (%.0f s): %d target demos, %d validation demos, %d videos x %d magnitudes",
+             cfg.shift, timings["data_s"], demos.num_episodes, val_ds.num_episodes, cfg.data.num_videos, len(magnitudes))
 
-    # ---- pretraining, one encoder per (magnitude, objective), until the held-out loss levels off; then the
-    # snapshot with the best frozen probe on the target demos (Paper B A.2), beside the random CNN's probe
+    # ---- pretraining, one encoder per (magnitude, objective, seed), until the held-out loss levels off; then the
+    # snapshot with the best frozen probe on the target demos (Paper B A.2). Each encoder's information (KL per
+    # frame, active dims) and its probe against the random CNN's over the same inits: the gate
     t0 = time.perf_counter()
     model = dict(FITVID_PRESETS[cfg.pretrain.model])
     size = spec.target.image_size
     pc = cfg.pretrain
 
     def random_encoder(seed: int):
-        torch.manual_seed(seed)
+        torch.manual_seed(seed)  # the initialisation pretrain_encoder(seed=seed) starts from
         return FitVidEncoder(image_size=size, widths=model["widths"], blocks_per_stage=model["blocks_per_stage"],
-                             latent_dim=model["latent_dim"])
+                             latent_dim=model["latent_dim"], variational=True)
 
     probe_demos = cfg.pretrain.probe_demos or min(cfg.bc.demo_counts)
     if probe_demos > demos.num_episodes:
@@ -404,37 +433,59 @@ def _run(cfg: StudyShiftConfig) -> dict:
     probe_train = demo_steps(probe_demos)
     probe_kw = dict(steps=pc.probe_steps, batch_size=min(64, cfg.bc.batch_size), hidden=tuple(cfg.bc.hidden[:2]),
                     seed=cfg.seed)
-    random_probe = study.probe_mse(random_encoder(cfg.seed), probe_train, val, **probe_kw)
-    encoders, pretrain_info, encoder_rows = {}, {}, []
-    for m in magnitudes:
-        for obj in cfg.pretrain.objectives:
-            enc, info = study.pretrain_encoder(
-                obj, videos[m], run_dir / "encoders" / f"{m}__{obj}.pt".replace("/", "_"), image_size=size,
-                widths=model["widths"], blocks_per_stage=model["blocks_per_stage"], latent_dim=model["latent_dim"],
-                steps=pc.steps, batch_frames=pc.batch_frames, lr=pc.lr, horizon=pc.horizon, beta=pc.beta,
-                seed=cfg.seed, eval_every=pc.eval_every, patience=pc.patience, min_delta=pc.min_delta,
-                val_fraction=pc.val_fraction, num_candidates=pc.num_candidates, desc=f"pretrain {obj} {m}")
-            sel = study.select_encoder_by_probe(enc, info["candidates"], probe_train, val, **probe_kw)
-            encoders[(m, obj)] = enc
-            curve = info["curve"]
-            row = {"magnitude": m, "objective": obj, "steps": info["steps"], "stopped_early": info["stopped_early"],
-                   "first_val_loss": curve[0][2] if curve else None, "last_val_loss": curve[-1][2] if curve else None,
-                   "selected_step": sel["step"], "probe_mse": sel["probe_mse"], "random_cnn_probe_mse": random_probe,
-                   "probe_mse_by_step": sel["probe_mse_by_step"], "figure": info["figure"]}
-            encoder_rows.append(row)
-            pretrain_info[f"{m}/{obj}"] = {k: v for k, v in info.items() if k != "candidates"} | {"selection": sel}
-            logger.log_scalar(f"pretrain/{m}/{obj}/final_loss", float(info["final_loss"] or 0.0))
-            logger.log_scalar(f"pretrain/{m}/{obj}/probe_mse", float(sel["probe_mse"]))
-            log.info("encoder %s/%s: %d steps%s, snapshot %d selected, probe MSE %.4f (random CNN %.4f)", m, obj,
-                     info["steps"], " (levelled off)" if info["stopped_early"] else "", sel["step"], sel["probe_mse"],
-                     random_probe)
+    info_frames = val[image_key][:512]
+    random_probes = {s: study.probe_mse(random_encoder(s), probe_train, val, **probe_kw) for s in pc.seeds}
+    rand_mean, rand_se = study.mean_se(list(random_probes.values()))
+    random_info = {s: study.encoder_information(random_encoder(s), info_frames) for s in pc.seeds}
+    log.info("study %s: random CNN probe MSE %.4f ± %.4f over %d inits (the gate)", cfg.shift, rand_mean, rand_se,
+             len(pc.seeds))
+    encoders, pretrain_info, encoder_rows, informative = {}, {}, [], {}
+    for s in pc.seeds:
+        encoder_rows.append({"magnitude": study.REFERENCE_MAGNITUDE, "objective": "random_cnn", "encoder_seed": s,
+                             "probe_mse": random_probes[s], **random_info[s]})
+    n_enc = len(magnitudes) * len(cfg.pretrain.objectives) * len(pc.seeds)
+    for i, (m, obj, seed) in enumerate((m, obj, seed) for m in magnitudes for obj in cfg.pretrain.objectives
+                                       for seed in pc.seeds):
+        enc, info = study.pretrain_encoder(
+            obj, videos[m], run_dir / "encoders" / f"{m}__{obj}__s{seed}.pt".replace("/", "_"), image_size=size,
+            widths=model["widths"], blocks_per_stage=model["blocks_per_stage"], latent_dim=model["latent_dim"],
+            steps=pc.steps, batch_frames=pc.batch_frames, lr=pc.lr, horizon=pc.horizon, beta=pc.beta,
+            seed=seed, eval_every=pc.eval_every, patience=pc.patience, min_delta=pc.min_delta,
+            val_fraction=pc.val_fraction, num_candidates=pc.num_candidates, desc=f"pretrain {obj} {m} s{seed}")
+        sel = study.select_encoder_by_probe(enc, info["candidates"], probe_train, val, **probe_kw)
+        encoders[(m, obj, seed)] = enc
+        meas = study.encoder_information(enc, info_frames)
+        good = bool(sel["probe_mse"] < rand_mean)
+        informative[(m, obj, seed)] = good
+        curve = info["curve"]
+        row = {"magnitude": m, "objective": obj, "encoder_seed": seed, "steps": info["steps"],
+               "stopped_early": info["stopped_early"], "first_val_loss": curve[0][2] if curve else None,
+               "last_val_loss": curve[-1][2] if curve else None, "selected_step": sel["step"],
+               "probe_mse": sel["probe_mse"], "random_cnn_probe_mean": rand_mean, "random_cnn_probe_se": rand_se,
+               "probe_margin_in_random_se": (rand_mean - sel["probe_mse"]) / rand_se if rand_se > 0 else math.nan,
+               "informative": good, **meas, "probe_mse_by_step": sel["probe_mse_by_step"], "figure": info["figure"]}
+        encoder_rows.append(row)
+        pretrain_info[f"{m}/{obj}/s{seed}"] = {k: v for k, v in info.items() if k != "candidates"} | {"selection": sel}
+        logger.log_scalar(f"pretrain/{m}/{obj}/s{seed}/final_loss", float(info["final_loss"] or 0.0))
+        logger.log_scalar(f"pretrain/{m}/{obj}/s{seed}/probe_mse", float(sel["probe_mse"]))
+        log.info("study %s: stage 2/3 encoder %d/%d %s/%s seed %d: %d steps%s, snapshot %d, probe MSE %.4f (random "
+                 "CNN %.4f ± %.4f: %s), KL %.1f nats/frame, %d/%d active dims", cfg.shift, i + 1, n_enc, m, obj, seed,
+                 info["steps"], " (levelled off)" if info["stopped_early"] else "", sel["step"], sel["probe_mse"],
+                 rand_mean, rand_se, "informative" if good else "NOT informative", meas["kl_nats_per_frame"],
+                 meas["active_dims"], meas["latent_dim"])
     study.write_csv(encoder_rows, run_dir / "encoders.csv")
     timings["pretrain_s"] = time.perf_counter() - t0
 
-    # ---- cells
-    cells = [study.Cell(study.REFERENCE_MAGNITUDE, ref, "scratch", int(n)) for ref in cfg.bc.references for n in cfg.bc.demo_counts]
-    cells += [study.Cell(m, obj, mode, int(n)) for m in magnitudes for obj in cfg.pretrain.objectives
-              for mode in cfg.bc.modes for n in cfg.bc.demo_counts]
+    # ---- cells: the oracle once per demo count; the random CNN (frozen) and the scratch CNN once per init; every
+    # pretrained encoder in every adaptation mode
+    ref_cells = {"state": lambda n: [study.Cell(study.REFERENCE_MAGNITUDE, "state", "scratch", n)],
+                 "random_cnn": lambda n: [study.Cell(study.REFERENCE_MAGNITUDE, "random_cnn", "frozen", n, s)
+                                          for s in pc.seeds],
+                 "scratch_cnn": lambda n: [study.Cell(study.REFERENCE_MAGNITUDE, "scratch_cnn", "finetune", n, s)
+                                           for s in pc.seeds]}
+    cells = [c for ref in cfg.bc.references for n in cfg.bc.demo_counts for c in ref_cells[ref](int(n))]
+    cells += [study.Cell(m, obj, mode, int(n), seed) for m in magnitudes for obj in cfg.pretrain.objectives
+              for mode in cfg.bc.modes for n in cfg.bc.demo_counts for seed in pc.seeds]
     max_steps = cfg.eval.max_steps or spec.target.horizon
     if cfg.eval.workers > 1:
         from functools import partial
@@ -451,7 +502,7 @@ def _run(cfg: StudyShiftConfig) -> dict:
     ctx = study.StudyContext(demos=demo_steps, val=val, encoders=encoders, make_random_encoder=random_encoder,
                              eval_env=eval_env, bc=bc, num_seeds=cfg.bc.num_seeds, keep_seeds=cfg.bc.keep_seeds,
                              eval_episodes=cfg.eval.episodes, max_steps=max_steps, seed=cfg.seed, eval_seed=cfg.eval.seed,
-                             eval_seeding=cfg.eval.seeding)
+                             eval_seeding=cfg.eval.seeding, deterministic=cfg.eval.deterministic)
     store = study.CellStore(run_dir)
 
     def on_done(cell, record):
@@ -460,23 +511,42 @@ def _run(cfg: StudyShiftConfig) -> dict:
     t0 = time.perf_counter()
     try:
         records, stats = study.run_cells(cells, lambda c: study.run_study_cell(c, ctx), store,
-                                         desc=f"study {cfg.shift}", on_done=on_done)
+                                         desc=f"study {cfg.shift} stage 3/3", on_done=on_done)
     finally:
         eval_env.close()
     timings["cells_s"] = time.perf_counter() - t0
 
-    # ---- tables and figure
+    # ---- tables, verdicts and figure
     for rec in records:
         rec["shift"] = cfg.shift
-    columns = ["shift", "magnitude", "objective", "mode", "num_demos", "success_mean", "success_se", "kept_successes",
-               "kept_seeds", "kept_val_mse", "val_mse", "best_steps", "best_phases", "kept_best_phases",
-               "probe_val_mse", "num_train_steps", "train_s", "eval_s", "wall_s"]
+        if rec["magnitude"] != study.REFERENCE_MAGNITUDE:
+            rec["informative"] = informative.get((rec["magnitude"], rec["objective"], rec.get("encoder_seed")))
+    columns = ["shift", "magnitude", "objective", "mode", "num_demos", "encoder_seed", "informative", "success_mean",
+               "success_se", "kept_successes", "num_episodes", "kept_seeds", "kept_val_mse", "val_mse", "best_steps",
+               "best_phases", "kept_best_phases", "probe_val_mse", "num_train_steps", "train_s", "eval_s", "wall_s"]
     results_csv = study.write_csv(records, run_dir / "results.csv", columns)
-    summary = study.aggregate_results(records)
     order = {m: i for i, m in enumerate([study.REFERENCE_MAGNITUDE] + magnitudes)}
-    summary.sort(key=lambda r: (order.get(r["magnitude"], 99), r["objective"], r["mode"]))
-    summary_csv = study.write_csv(summary, run_dir / "summary.csv")
-    figure = study.plot_shift_results(summary, run_dir / "figure.png", magnitudes=magnitudes,
+
+    def sort(rows):
+        return sorted(rows, key=lambda r: (order.get(r["magnitude"], 99), r["objective"], r["mode"], str(r["num_demos"])))
+
+    summary = sort(study.aggregate_by_encoder(records))
+    pooled = sort(study.aggregate_by_encoder(records, pool_demo_counts=True))
+    summary_csv = study.write_csv(summary + pooled, run_dir / "summary.csv")
+    from torchrl_skills.studies.verdicts import encoder_units, final_verdicts, shift_contrasts
+
+    units = encoder_units([r for r in records if r["magnitude"] != study.REFERENCE_MAGNITUDE])
+    verdicts = final_verdicts(shift_contrasts(units, cfg.shift, informative=informative))
+    verdict_cols = ["shift", "test", "objective", "num_demos", "terms", "estimate", "se", "se_bootstrap", "se_binomial",
+                    "ci", "p_support", "p_contradict", "p_support_holm", "p_contradict_holm", "mdd", "verdict", "why"]
+    verdicts_csv = study.write_csv(verdicts, run_dir / "verdicts.csv", verdict_cols)
+    for v in verdicts:
+        est = v["estimate"]
+        log.info("study %s: %s (%s, %s demos) %s = %s: %s%s", cfg.shift, v["test"], v["objective"], v["num_demos"],
+                 v["terms"], est if isinstance(est, str) else f"{est:+.3f} ± {v['se']:.3f} (p {v['p_support']:.3f}, "
+                 f"Holm in this shift {v.get('p_support_holm', float('nan')):.3f}, MDD {v['mdd']:.3f})", v["verdict"],
+                 f" ({v['why']})" if v.get("why") else "")
+    figure = study.plot_shift_results(pooled, run_dir / "figure.png", magnitudes=magnitudes,
                                       title=f"{cfg.shift} shift ({spec.target.suite}: {', '.join(spec.target.tasks)})",
                                       xlabel=f"{cfg.shift} shift magnitude")
     timings["total_s"] = time.perf_counter() - t_start
@@ -487,8 +557,12 @@ def _run(cfg: StudyShiftConfig) -> dict:
         "cells_run": stats["run"],
         "cells_skipped": stats["skipped"],
         "summary": summary,
+        "pooled": pooled,
+        "verdicts": verdicts,
+        "random_cnn_probe": {"mean": rand_mean, "se": rand_se, "by_init": random_probes},
         "results_csv": str(results_csv),
         "summary_csv": str(summary_csv),
+        "verdicts_csv": str(verdicts_csv),
         "figure": str(figure),
         "timings": timings,
         "mean_cell_wall_s": sum(cell_walls) / len(cell_walls) if cell_walls else 0.0,

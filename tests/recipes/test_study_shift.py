@@ -22,7 +22,7 @@ def _smoke(tmp_path):
 
 def test_smoke_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
     cfg = _smoke(tmp_path)
-    expected = 2 + 2 * 2  # (state, random_cnn) + 2 magnitudes x (frozen, lpft), one demo count
+    expected = 3 + 2 * 2  # (state, random_cnn, scratch_cnn) + 2 magnitudes x (frozen, lpft), one demo count, one seed
     real = study.run_study_cell
     calls = []
 
@@ -46,7 +46,8 @@ def test_smoke_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
     with open(out["results_csv"]) as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == expected
-    assert {r["objective"] for r in rows} == {"state", "random_cnn", "vae"}
+    assert {r["objective"] for r in rows} == {"state", "random_cnn", "scratch_cnn", "vae"}
+    assert {r["encoder_seed"] for r in rows if r["objective"] != "state"} == {"0"}
     assert {(r["magnitude"], r["mode"]) for r in rows if r["objective"] == "vae"} == {
         ("in-dist", "frozen"), ("in-dist", "lpft"), ("shift-1", "frozen"), ("shift-1", "lpft")}
     for r in rows:
@@ -54,19 +55,26 @@ def test_smoke_runs_and_resumes_after_a_kill(tmp_path, monkeypatch):
         assert len(r["kept_seeds"].split(";")) == cfg.bc.keep_seeds
         assert len(r["val_mse"].split(";")) == cfg.bc.num_seeds
     assert (tmp_path / "runs" / "camera" / "figure.png").stat().st_size > 1000
-    assert {r["mode"] for r in out["summary"]} == {"scratch", "frozen", "lpft"}
+    assert {r["mode"] for r in out["summary"]} == {"scratch", "frozen", "lpft", "finetune"}
+    assert {r["num_encoders"] for r in out["summary"]} == {1}
+    # T1-T3 of the camera shift, each with its verdict (one encoder: every SE is the binomial one)
+    assert [v["test"] for v in out["verdicts"]] == ["T1", "T2", "T3"]
+    assert all(v["verdict"] in ("supported", "contradicted", "within noise", "not testable") for v in out["verdicts"])
+    assert (tmp_path / "runs" / "camera" / "verdicts.csv").is_file()
     # the kept seeds are the lowest held-out MSEs
-    rec = json.loads(next(cells_dir.glob("in-dist__vae__lpft__n2.json")).read_text())
+    rec = json.loads(next(cells_dir.glob("in-dist__vae__lpft__n2__e0.json")).read_text())
     assert rec["kept_val_mse"] == sorted(rec["val_mse"])[: cfg.bc.keep_seeds]
     assert set(rec["best_phases"]) <= {"head", "finetune"} and len(rec["val_curves"]) == cfg.bc.num_seeds
     # the encoders' table: probe-selected snapshot and the random CNN's probe beside it
     with open(out["encoders_csv"]) as f:
         enc_rows = list(csv.DictReader(f))
-    assert {r["magnitude"] for r in enc_rows} == {"in-dist", "shift-1"}
+    assert {r["magnitude"] for r in enc_rows} == {"reference", "in-dist", "shift-1"}
     for r in enc_rows:
-        assert float(r["probe_mse"]) > 0 and float(r["random_cnn_probe_mse"]) > 0
-        assert int(r["selected_step"]) in (1, 2)
-    assert (tmp_path / "runs" / "camera" / "encoders" / "in-dist__vae_curve.png").is_file()
+        assert float(r["probe_mse"]) > 0 and int(r["active_dims"]) >= 0 and float(r["kl_nats_per_frame"]) >= 0
+        if r["magnitude"] != "reference":
+            assert int(r["selected_step"]) in (1, 2) and float(r["random_cnn_probe_mean"]) > 0
+            assert r["informative"] == str(float(r["probe_mse"]) < float(r["random_cnn_probe_mean"]))
+    assert (tmp_path / "runs" / "camera" / "encoders" / "in-dist__vae__s0_curve.png").is_file()
 
     # a finished sweep does nothing again; encoders and datasets are reused
     out = study_shift.main(cfg)
@@ -99,16 +107,22 @@ def test_config_validation():
         study_shift.PretrainConfig(probe_demos=0)
 
 
+FINGERPRINT = "0fb0e34ad331"
+
+
 def test_probe_demos_none_keeps_the_fingerprint_of_earlier_runs():
     """probe_demos=None is what every run made before the option did: their run directories must still resume."""
     # eval.seeding=chained is how those runs seeded their rollouts (before the sharded evaluation)
     cfg = study_shift.cpu()
     cfg.eval.seeding = "chained"
-    # the fingerprint of `--preset cpu shift=camera` before the option existed (docs/results-shift.md's run); a
+    cfg.pretrain.probe_demos = None
+    # the fingerprint of this configuration (the cpu preset of issue 25 with the older seeding and probe); a
     # deliberate change of the cpu preset changes it too: then update this value
-    assert study_shift._fingerprint(cfg) == "8630419801fb"
+    assert study_shift._fingerprint(cfg) == FINGERPRINT
     fixed = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, probe_demos=10))
     assert study_shift._fingerprint(fixed) != study_shift._fingerprint(cfg)
+    more_seeds = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, seeds=[0, 1, 2, 3]))
+    assert study_shift._fingerprint(more_seeds) == study_shift._fingerprint(cfg)  # more encoders extend the study
     # the new default seeding is another configuration; where the rollouts run is not
     assert study_shift._fingerprint(study_shift.cpu()) != study_shift._fingerprint(cfg)
     base = study_shift.cpu()
@@ -141,4 +155,4 @@ def test_smoke_preset_runs_for_every_shift(shift, tmp_path):
 
     out = study_shift.main(cfg)
     assert out["magnitudes"] == list(make_shift_spec(shift).magnitudes[:2])
-    assert out["cells_run"] == 2 + 2 * 2 and all(r["num_episodes"] >= 1 for r in out["summary"])
+    assert out["cells_run"] == 3 + 2 * 2 and all(r["rollouts"] >= 1 for r in out["summary"])

@@ -17,8 +17,10 @@ The KL is the closed form ``0.5 * sum_d (scale^2 + loc^2 - 1 - log scale^2)``, s
 dimensions. Both are averaged over valid frames (padded steps of a ``batch_time`` batch, marked by
 ``("collector", "mask")``, are dropped before encoding).
 
-Paper B gives no value for beta. The default ``beta = 1e-4`` with the per-pixel mean error is our
-choice (a weak KL so that a 256-d latent keeps the image content); set it per study.
+Paper B gives no value for beta. The default ``beta = 1e-6`` with the per-pixel mean error is our choice, made on
+validation data: at 1e-4 the posterior kept 2-6 nats per frame and a frozen probe on it did worse than on a random
+CNN (0.085-0.110 held-out MSE against 0.057-0.066 for random inits, not improving with steps); at 1e-6 the probe
+fell steadily to 0.054 at 1000 steps on the same 20 videos (docs/results-shift.md). Set it per study.
 
 Reference:
     Paper B, §3 (beta-VAE, Higgins et al. 2017); Kingma & Welling 2014 (reparameterisation).
@@ -144,7 +146,7 @@ class BetaVAELoss(_VAELoss):
         decoder (nn.Module): ``decoder(z) -> image`` in ``[0, 1]`` (e.g. ``FitVidDecoder``).
 
     Keyword Args:
-        beta (float): KL weight. Defaults to 1e-4 (Paper B gives none; see the module docstring).
+        beta (float): KL weight. Defaults to 1e-6 (Paper B gives none; see the module docstring).
         reconstruction (str): ``"mean"`` (per-pixel mean squared error) or ``"sum"``. Defaults to ``"mean"``.
 
     Reads ``image`` (any batch shape; uint8 or float in [0, 1]) and, if present, ``mask``. Writes
@@ -179,7 +181,7 @@ class BetaVAELoss(_VAELoss):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, encoder: nn.Module, decoder: nn.Module, *, beta: float = 1e-4, reconstruction: str = "mean") -> None:
+    def __init__(self, encoder: nn.Module, decoder: nn.Module, *, beta: float = 1e-6, reconstruction: str = "mean") -> None:
         super().__init__(encoder, decoder, beta=beta, reconstruction=reconstruction)
 
     @dispatch

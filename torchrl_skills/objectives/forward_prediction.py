@@ -67,7 +67,7 @@ class ForwardPredictionLoss(_VAELoss):
     Keyword Args:
         horizon (int): n, frames ahead. Defaults to 5 (Paper B §3).
         condition_on_actions (bool): feed ``a_t .. a_{t+n-1}`` to the decoder. Defaults to False.
-        beta (float): KL weight. Defaults to 1e-4 (as :class:`BetaVAELoss`).
+        beta (float): KL weight. Defaults to 1e-6 (as :class:`BetaVAELoss`).
         reconstruction (str): ``"mean"`` or ``"sum"``. Defaults to ``"mean"``.
 
     Reads ``image`` ``[B, T, C, H, W]``, ``mask`` ``[B, T]`` (optional) and, with conditioning,
@@ -111,7 +111,7 @@ class ForwardPredictionLoss(_VAELoss):
         *,
         horizon: int = 5,
         condition_on_actions: bool = False,
-        beta: float = 1e-4,
+        beta: float = 1e-6,
         reconstruction: str = "mean",
     ) -> None:
         if horizon < 1:

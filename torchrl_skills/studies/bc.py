@@ -290,8 +290,9 @@ def make_eval_policy(result: Mapping[str, Any]) -> nn.Module:
 
 
 def evaluate_policy(policy: nn.Module, env, *, episodes: int, max_steps: int, seed: int,
-                    seeding: str = "per_episode") -> dict:
-    """Success rate of ``policy`` over ``episodes`` closed-loop episodes (deterministic actions: the Gaussian mean).
+                    seeding: str = "per_episode", deterministic: bool = True) -> dict:
+    """Success rate of ``policy`` over ``episodes`` closed-loop episodes (``deterministic``: the Gaussian mean;
+    otherwise sampled actions, as Paper B's Gaussian policy acts).
 
     ``env`` is a TorchRL env or a :class:`~torchrl_skills.evaluation.distributed.ShardedEvaluator` (several workers).
     ``seeding="per_episode"``: episode i starts from a seed of ``(seed, i)``, the same episodes on any number of
@@ -306,12 +307,12 @@ def evaluate_policy(policy: nn.Module, env, *, episodes: int, max_steps: int, se
     if isinstance(env, ShardedEvaluator):
         if seeding != "per_episode":
             raise ValueError("a ShardedEvaluator seeds every episode by its index: use seeding='per_episode'")
-        result = env.evaluate(policy, episodes, seed=seed, max_steps=max_steps, deterministic=True)
+        result = env.evaluate(policy, episodes, seed=seed, max_steps=max_steps, deterministic=deterministic)
     elif seeding == "per_episode":
-        result = rollout_episodes(env, policy, episodes, max_steps=max_steps, deterministic=True,
+        result = rollout_episodes(env, policy, episodes, max_steps=max_steps, deterministic=deterministic,
                                   episode_seeds=episode_seeds(seed, range(episodes)))
     else:
-        result = rollout_episodes(env, policy, episodes, max_steps=max_steps, seed=seed, deterministic=True)
+        result = rollout_episodes(env, policy, episodes, max_steps=max_steps, seed=seed, deterministic=deterministic)
     return {"success_rate": result.success_rate, "mean_length": result.mean_length,
             "successes": [bool(s) for s in result.success.tolist()], "faults": result.faults}
 

@@ -43,8 +43,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from torchrl_skills.utils.run import progress
 
-__all__ = ["Cell", "CellStore", "run_cells", "mean_se", "aggregate_results", "write_csv", "plot_shift_results",
-           "REFERENCE_MAGNITUDE"]
+__all__ = ["Cell", "CellStore", "run_cells", "mean_se", "aggregate_results", "aggregate_by_encoder", "write_csv",
+           "plot_shift_results", "REFERENCE_MAGNITUDE"]
 
 log = logging.getLogger(__name__)
 
@@ -65,17 +65,22 @@ class Cell:
             (``"state"``: BC on the ground-truth state; ``"random_cnn"``: BC through a randomly initialised CNN).
         mode: the adaptation mode (``"frozen"``, ``"lpft"``, ``"finetune"``; references use ``"scratch"``).
         num_demos: the number of downstream demonstrations.
+        encoder_seed: the pretraining seed of the cell's encoder (of the random init, for the random-CNN and
+            scratch references); None for the oracle-state reference. The encoder is the study's statistical unit.
     """
 
     magnitude: str
     objective: str
     mode: str
     num_demos: int
+    encoder_seed: int | None = None
 
     @property
     def cell_id(self) -> str:
         """A file-name-safe id, unique per cell."""
         parts = [self.magnitude, self.objective, self.mode, f"n{self.num_demos}"]
+        if self.encoder_seed is not None:
+            parts.append(f"e{self.encoder_seed}")
         return "__".join(_SAFE.sub("_", p) for p in parts)
 
     @property
@@ -168,8 +173,10 @@ def run_cells(
     """
     records, n_run, n_skipped = [], 0, 0
     bar = progress(total=len(cells), desc=desc)
+    todo = sum(not store.done(c) for c in cells)
+    spent = 0.0
     try:
-        for cell in cells:
+        for i, cell in enumerate(cells):
             if store.done(cell):
                 record = store.load(cell)
                 n_skipped += 1
@@ -181,6 +188,11 @@ def run_cells(
                 store.save(cell, record)
                 record = store.load(cell)
                 n_run += 1
+                spent += record["wall_s"]
+                left = todo - n_run
+                eta = spent / n_run * left
+                log.info("%s: cell %d/%d %s done in %.0f s; %d to run, ETA %.0f min", desc, i + 1, len(cells),
+                         cell.cell_id, record["wall_s"], left, eta / 60)
             records.append(record)
             if on_done is not None:
                 on_done(cell, record)
@@ -248,6 +260,46 @@ def aggregate_results(records: Sequence[Mapping[str, Any]], *, demo_counts: Sequ
     return rows
 
 
+def aggregate_by_encoder(records: Sequence[Mapping[str, Any]], *, pool_demo_counts: bool = False) -> list[dict]:
+    """Success per (magnitude, objective, mode[, num_demos]) with the **encoder** as the unit: each encoder's rate
+    is its rollouts pooled over its kept BC seeds; the row holds the mean over encoders ± its SE, the SE floored at
+    the binomial SE of all the row's rollouts (with one encoder, or encoders that agree, the between-encoder
+    spread says nothing). ``pool_demo_counts`` pools the demo counts (Figure 4's aggregation; an encoder then
+    counts once per demo count).
+
+    Examples:
+        >>> recs = [dict(magnitude="in-dist", objective="vae", mode="frozen", num_demos=10, encoder_seed=s,
+        ...              kept_successes=[r], num_episodes=20) for s, r in enumerate([0.5, 0.7, 0.6])]
+        >>> row, = aggregate_by_encoder(recs)
+        >>> round(row["success_mean"], 2), row["num_encoders"], row["rollouts"]
+        (0.6, 3, 60)
+    """
+    groups: dict[tuple, list] = defaultdict(list)
+    phases: dict[tuple, list] = defaultdict(list)
+    for rec in records:
+        n = int(rec.get("num_episodes") or 0)
+        kept = [float(x) for x in rec.get("kept_successes") or []]
+        if not n or not kept:
+            continue
+        key = (rec["magnitude"], rec["objective"], rec["mode"]) + (() if pool_demo_counts else (int(rec["num_demos"]),))
+        groups[key].append((sum(kept) / len(kept), n))
+        phases[key].extend(rec.get("kept_best_phases") or [])
+    rows = []
+    for key, units in groups.items():
+        rates = [r for r, _ in units]
+        mean, se = mean_se(rates)
+        total = sum(n for _, n in units)
+        p = sum(r * n for r, n in units) / total
+        binomial = math.sqrt(max(p * (1 - p), 0.25 / total) / total)
+        ph = phases[key]
+        row = {"magnitude": key[0], "objective": key[1], "mode": key[2],
+               "num_demos": "all" if pool_demo_counts else key[3], "success_mean": mean, "success_se": max(se, binomial),
+               "se_encoders": se, "se_binomial": binomial, "num_encoders": len(units), "rollouts": total,
+               "finetune_selected": (sum(x == "finetune" for x in ph) / len(ph)) if ph else None}
+        rows.append(row)
+    return rows
+
+
 def write_csv(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike, columns: Sequence[str] | None = None) -> Path:
     """Write ``rows`` as CSV, atomically. Columns default to the union of the rows' keys, in first-seen order.
 
@@ -269,7 +321,8 @@ def write_csv(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike, column
 
 _MODE_STYLE = {"frozen": ("tab:blue", "o"), "lpft": ("tab:orange", "s"), "finetune": ("tab:green", "^")}
 _MODE_LABEL = {"frozen": "frozen", "lpft": "LP-FT", "finetune": "full finetune"}
-_REF_STYLE = {"state": ("black", "--", "oracle state"), "random_cnn": ("gray", ":", "random CNN (scratch)")}
+_REF_STYLE = {"state": ("black", "--", "oracle state"), "random_cnn": ("gray", ":", "random CNN, frozen"),
+              "scratch_cnn": ("tab:brown", "-.", "CNN from scratch (BC end to end)")}
 
 
 def plot_shift_results(

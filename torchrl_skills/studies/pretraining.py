@@ -17,12 +17,13 @@ from torchrl_skills.utils.run import progress
 log = logging.getLogger(__name__)
 
 __all__ = ["OBJECTIVES", "REFERENCES", "MODES", "load_steps", "encode_frames", "make_pretraining_loss",
-           "pretrain_encoder", "plot_pretraining_curve", "select_encoder_by_probe", "probe_mse"]
+           "pretrain_encoder", "plot_pretraining_curve", "select_encoder_by_probe", "probe_mse", "encoder_information"]
 
 #: Pretraining objectives of the study (Paper B §3 and §5.1).
 OBJECTIVES = ("vae", "fp", "fp_action", "tcn")
-#: Reference policies (Paper B §4): BC on ground-truth state, BC through a randomly initialised CNN.
-REFERENCES = ("state", "random_cnn")
+#: Reference policies (Paper B §4): BC on ground-truth state (the oracle), BC on a frozen randomly initialised CNN,
+#: and BC training a CNN end to end from a random init (scratch).
+REFERENCES = ("state", "random_cnn", "scratch_cnn")
 #: Adaptation modes of pretrained encoders (Paper B §3, §5.2).
 MODES = ("frozen", "lpft", "finetune")
 
@@ -54,7 +55,7 @@ def encode_frames(encoder: nn.Module, images: torch.Tensor, *, batch_size: int =
 
 
 def make_pretraining_loss(objective: str, encoder: nn.Module, *, image_size: int, widths: Sequence[int],
-                          blocks_per_stage: int, latent_dim: int, action_dim: int, horizon: int = 5, beta: float = 1e-4):
+                          blocks_per_stage: int, latent_dim: int, action_dim: int, horizon: int = 5, beta: float = 1e-6):
     """The LossModule of a pretraining objective, with a fresh FitVid decoder where it needs one.
 
     Args:
@@ -103,7 +104,7 @@ def pretrain_encoder(
     batch_frames: int,
     lr: float = 1e-3,
     horizon: int = 5,
-    beta: float = 1e-4,
+    beta: float = 1e-6,
     seed: int = 0,
     checkpoint_every: int | None = None,
     val_fraction: float = 0.1,
@@ -360,3 +361,46 @@ def probe_mse(encoder: nn.Module, train: TensorDictBase, val: TensorDictBase, *,
 
     return train_bc_policy("frozen", train, val, encoder=encoder, hidden=hidden, steps=steps, batch_size=batch_size,
                            num_checkpoints=2, seed=seed)["val_mse"]
+
+
+@torch.no_grad()
+def encoder_information(encoder: nn.Module, images: torch.Tensor, *, batch_size: int = 256,
+                        active_threshold: float = 0.01) -> dict:
+    """How much a variational encoder's posterior says about the frames ``images`` ``[N, C, H, W]``:
+
+    * ``kl_nats_per_frame``: the mean over frames of KL(q(z | I) || N(0, I)) = 0.5 Σ_d (σ² + μ² − 1 − log σ²), in
+      nats (what the β-VAE term prices; a posterior that carries little keeps it near 0);
+    * ``active_dims``: the latent dimensions whose posterior mean varies across frames by more than
+      ``active_threshold`` (Burda et al.'s active units, Cov_I[E_q(z_d | I)] > 0.01), out of ``latent_dim``.
+
+    An encoder without a ``posterior`` (a deterministic one) gives NaN KL and counts active dimensions of its output.
+
+    Examples:
+        >>> from torchrl_skills.modules import FitVidEncoder, FITVID_PRESETS
+        >>> enc = FitVidEncoder(**FITVID_PRESETS["smoke"], image_size=32, variational=True)
+        >>> out = encoder_information(enc, torch.rand(6, 3, 32, 32))
+        >>> sorted(out), out["latent_dim"] == enc.latent_dim
+        (['active_dims', 'kl_nats_per_frame', 'latent_dim'], True)
+    """
+    modes = [(m, m.training) for m in encoder.modules()]
+    encoder.eval()
+    try:
+        locs, kls = [], []
+        for i in range(0, images.shape[0], batch_size):
+            x = images[i:i + batch_size]
+            if x.dtype == torch.uint8:
+                x = x.float() / 255.0
+            if hasattr(encoder, "posterior") and getattr(encoder, "variational", True):
+                loc, scale = encoder.posterior(x)
+                var = scale.pow(2)
+                kls.append(0.5 * (var + loc.pow(2) - 1 - var.clamp_min(1e-12).log()).sum(-1))
+            else:
+                loc = encoder(x)
+            locs.append(loc.float())
+        loc = torch.cat(locs, 0)
+        active = int((loc.var(0, unbiased=False) > active_threshold).sum()) if loc.shape[0] > 1 else 0
+        kl = float(torch.cat(kls).mean()) if kls else math.nan
+    finally:
+        for m, training in modes:
+            m.training = training
+    return {"kl_nats_per_frame": kl, "active_dims": active, "latent_dim": int(loc.shape[-1])}

@@ -35,8 +35,9 @@ class StudyContext:
     Attributes:
         demos: ``num_demos -> in-memory steps`` of the first ``num_demos`` downstream demos.
         val: held-out validation steps (the offline selection set).
-        encoders: ``(magnitude, objective) -> pretrained encoder``.
-        make_random_encoder: ``seed -> randomly initialised encoder`` (the random-CNN reference).
+        encoders: ``(magnitude, objective, encoder_seed) -> pretrained encoder``.
+        make_random_encoder: ``seed -> randomly initialised encoder`` (the random-CNN and scratch references: init
+            ``encoder_seed`` is the pretrained encoders' own initialisation of that seed).
         eval_env: the target env (reused by every cell), or a
             :class:`~torchrl_skills.evaluation.distributed.ShardedEvaluator` of it (several workers).
         bc: :class:`BCSettings`.
@@ -48,6 +49,7 @@ class StudyContext:
         eval_seed: the rollouts' env seed (every policy sees the same episodes).
         eval_seeding: ``"per_episode"`` (rollout i from a seed of ``(eval_seed, i)``) or ``"chained"`` (the env
             seeded once; the studies before the sharded evaluation); see :func:`evaluate_policy`.
+        deterministic: act with the Gaussian policy's mean (True) or sample it (False, Paper B's Gaussian policy).
     """
 
     demos: Callable[[int], TensorDictBase]
@@ -63,6 +65,7 @@ class StudyContext:
     seed: int = 0
     eval_seed: int = 12345
     eval_seeding: str = "per_episode"
+    deterministic: bool = True
 
 
 def run_study_cell(cell: Cell, ctx: StudyContext) -> dict:
@@ -74,33 +77,33 @@ def run_study_cell(cell: Cell, ctx: StudyContext) -> dict:
     """
     from torchrl_skills.evaluation.selection import mean_stderr
 
+    fixed = None
     if cell.objective == "state":
         mode = "state"
-    elif cell.objective == "random_cnn":
-        mode = "random"
+    elif cell.objective in ("random_cnn", "scratch_cnn"):
+        if cell.encoder_seed is None:
+            raise ValueError(f"cell {cell.cell_id}: the {cell.objective} reference needs an encoder_seed (its init)")
+        mode = "frozen" if cell.objective == "random_cnn" else "finetune"
+        fixed = ctx.make_random_encoder(cell.encoder_seed)
     else:
         mode = cell.mode
-        if (cell.magnitude, cell.objective) not in ctx.encoders:
-            raise KeyError(f"cell {cell.cell_id}: no pretrained encoder for {(cell.magnitude, cell.objective)}; "
-                           f"have {sorted(ctx.encoders)}")
+        key = (cell.magnitude, cell.objective, cell.encoder_seed)
+        if key not in ctx.encoders:
+            raise KeyError(f"cell {cell.cell_id}: no pretrained encoder for {key}; have {sorted(ctx.encoders)}")
+        fixed = ctx.encoders[key]
     train = ctx.demos(cell.num_demos)
     t0 = time.perf_counter()
     results = []
     for s in range(ctx.num_seeds):
         seed = 1000 * ctx.seed + s
-        if mode == "state":
-            encoder = None
-        elif mode == "random":
-            encoder = ctx.make_random_encoder(seed)
-        else:
-            encoder = ctx.encoders[(cell.magnitude, cell.objective)]
-        results.append(train_bc_policy(mode, train, ctx.val, encoder=encoder, seed=seed, **asdict(ctx.bc)))
+        results.append(train_bc_policy(mode, train, ctx.val, encoder=fixed, seed=seed, **asdict(ctx.bc)))
     train_s = time.perf_counter() - t0
     mse = [r["val_mse"] for r in results]
     kept = sorted(range(len(results)), key=lambda i: mse[i])[: ctx.keep_seeds]
     t1 = time.perf_counter()
     evals = [evaluate_policy(make_eval_policy(results[i]), ctx.eval_env, episodes=ctx.eval_episodes,
-                             max_steps=ctx.max_steps, seed=ctx.eval_seed, seeding=ctx.eval_seeding) for i in kept]
+                             max_steps=ctx.max_steps, seed=ctx.eval_seed, seeding=ctx.eval_seeding,
+                             deterministic=ctx.deterministic) for i in kept]
     eval_s = time.perf_counter() - t1
     successes = [e["success_rate"] for e in evals]
     mean, se = mean_stderr(successes)
