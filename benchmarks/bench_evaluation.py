@@ -49,7 +49,7 @@ def main() -> None:
     from torchrl_skills.recipes import skills_pipeline
     from torchrl_skills.recipes.cli import make_config
     from torchrl_skills.recipes.finetune_skills import load_skill_model
-    from torchrl_skills.utils.training import make_eval_env
+    from torchrl_skills.training import make_eval_env
 
     cfg = make_config("skills-pipeline", "cpu")
     tasks = [t if "/" in t else f"robosuite/{t}" for t in args.tasks.split(",")]

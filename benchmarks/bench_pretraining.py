@@ -53,7 +53,7 @@ def _frames_per_step(objective: str, B: int, T: int, tcn_per_video: int) -> int:
 
 def _time_steps(loss, td, steps: int) -> float:
     opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
-    from torchrl_skills.utils.training import sum_losses
+    from torchrl_skills.training import sum_losses
 
     def one():
         total = sum_losses(loss(td))

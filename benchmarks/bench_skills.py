@@ -65,7 +65,7 @@ def _adam_step(loss, td, lr: float = 3e-4, compile: bool = False):
 
     ``compile`` runs the loss's forward through ``torch.compile``, as the trainer's ``optim.compile`` does.
     """
-    from torchrl_skills.utils.training import sum_losses
+    from torchrl_skills.training import sum_losses
 
     opt = torch.optim.Adam(loss.parameters(), lr=lr)
     forward = torch.compile(loss) if compile else loss

@@ -224,7 +224,7 @@ def libero_task_specs() -> list:
     Names are ``"libero/<suite>/<task>"``; ``TaskSpec.suite`` is ``"libero"`` and ``splits`` is ``(<suite>,)``, so
     ``list_tasks(suite="libero", split="libero_90")`` lists LIBERO-90. The horizon is the protocol's 600 steps.
     """
-    from torchrl_skills.envs.registry import TaskSpec
+    from torchrl_skills.envs._task_table import TaskSpec
 
     return [
         TaskSpec(f"libero/{suite}/{name}", "libero", name, language, PROTOCOL.max_steps, (suite,), (),

@@ -327,7 +327,7 @@ def metaworld_task_specs() -> list:
         >>> [s.splits for s in specs if s.env_name == "drawer-open-v3"]
         [('test', 'ML10-test', 'ML45-train', 'MT10', 'MT50')]
     """
-    from torchrl_skills.envs.registry import TaskSpec
+    from torchrl_skills.envs._task_table import TaskSpec
 
     _require_metaworld()
     from metaworld import env_dict

@@ -38,75 +38,14 @@ from __future__ import annotations
 
 import importlib
 import logging
-from dataclasses import dataclass, field
-from typing import Any
+
+from torchrl_skills.envs._task_table import TASKS, TaskSpec
 
 __all__ = ["TaskSpec", "TASKS", "PAPER_A_SUITE", "register_task", "get_task", "list_tasks", "task_index", "make_env",
            "dataset_task_name"]
 
 log = logging.getLogger(__name__)
 
-
-@dataclass(frozen=True)
-class TaskSpec:
-    """Everything needed to build one task's env and to describe it.
-
-    Args:
-        name: registry name, ``"<suite>/<task>"``.
-        suite: ``"robosuite"`` or ``"metaworld"``.
-        env_name: the task name the builder takes: a robosuite env class or a variation of one
-            (``"LiftHigh"``), a MetaWorld env name.
-        language_instruction: the task text put in ``"language_instruction"``.
-        horizon: default episode length (truncation), in env steps.
-        splits: the splits the task belongs to (``"train"``, ``"test"``, ...).
-        objects: the task objects' body names (what the colour shift recolours by default).
-        kwargs: extra keyword arguments for the env constructor.
-        builder: ``"module:attr"`` of the env class / factory; called as ``builder(task=env_name, **kwargs)``.
-    """
-
-    name: str
-    suite: str
-    env_name: str
-    language_instruction: str
-    horizon: int
-    splits: tuple[str, ...] = ("train",)
-    objects: tuple[str, ...] = ()
-    kwargs: dict[str, Any] = field(default_factory=dict)
-    builder: str = "torchrl_skills.envs.robosuite:RobosuiteEnv"
-
-    def __post_init__(self):
-        if "/" not in self.name:
-            raise ValueError(f"TaskSpec name {self.name!r} must be '<suite>/<task>', e.g. 'robosuite/Lift'")
-        if self.horizon <= 0:
-            raise ValueError(f"TaskSpec {self.name!r}: horizon must be > 0, got {self.horizon}")
-        if isinstance(self.splits, str):
-            raise TypeError(f"TaskSpec {self.name!r}: splits must be a tuple of names, got the string {self.splits!r}")
-
-
-def _rs(env_name, instruction, horizon, splits, objects, **kwargs):
-    return TaskSpec(f"robosuite/{env_name}", "robosuite", env_name, instruction, horizon, splits, objects, kwargs)
-
-
-#: name -> TaskSpec, in registration order (the order defines :func:`task_index`).
-TASKS: dict[str, TaskSpec] = {
-    s.name: s
-    for s in [
-        _rs("Lift", "lift the red cube", 200, ("train",), ("cube_main",)),
-        _rs("Stack", "stack the red cube on top of the green cube", 400, ("train",), ("cubeA_main", "cubeB_main")),
-        _rs("PickPlaceCan", "pick up the can and place it in its bin", 400, ("train",), ("Can_main",)),
-        _rs("PickPlaceMilk", "pick up the milk carton and place it in its bin", 400, ("train",), ("Milk_main",)),
-        _rs("PickPlaceBread", "pick up the bread and place it in its bin", 400, ("train",), ("Bread_main",)),
-        _rs("PickPlaceCereal", "pick up the cereal box and place it in its bin", 400, ("train",), ("Cereal_main",)),
-        _rs("NutAssemblySquare", "fit the square nut onto the square peg", 400, ("train",), ("SquareNut_main",)),
-        _rs("NutAssemblyRound", "fit the round nut onto the round peg", 400, ("train",), ("RoundNut_main",)),
-        _rs("Door", "turn the handle and open the door", 300, ("train",), ("Door_main",), object_state_layout="raw"),
-        # variations (held out): robosuite envs with another goal, checked by the task plan's own success
-        _rs("LiftHigh", "lift the red cube high above the table", 130, ("test",), ("cube_main",)),
-        _rs("StackGreenOnRed", "stack the green cube on top of the red cube", 200, ("test",), ("cubeA_main", "cubeB_main")),
-        _rs("PickPlaceCanToBreadBin", "pick up the can and place it in the bread's bin", 250, ("test",), ("Can_main",)),
-        _rs("PickPlaceMilkToCanBin", "pick up the milk carton and place it in the can's bin", 350, ("test",), ("Milk_main",)),
-    ]
-}
 
 #: The robosuite suite of Paper A's Table 1, by split: tasks with scripted experts whose skills are shared;
 #: the ``"test"`` tasks are variations (new goals / combinations of the training tasks' skills).

@@ -79,7 +79,8 @@ from torchrl.envs.common import _EnvWrapper
 
 from torchrl_skills import keys
 from torchrl_skills.utils.errors import MissingDependencyError
-from torchrl_skills.envs import _gl
+import torchrl_skills.envs._gl as _gl
+from torchrl_skills.data.hdf5 import register_robomimic_env_args
 from torchrl_skills.envs._common import (
     OBJECT_STATE_DIM,
     OBJECT_STATE_LAYOUTS,
@@ -456,7 +457,7 @@ class RobosuiteWrapper(FastStepMixin, _EnvWrapper):
         self.done_spec = done_spec(self.device)
 
     def _registry_spec(self):
-        from torchrl_skills.envs.registry import TASKS
+        from torchrl_skills.envs._task_table import TASKS
 
         return TASKS.get(f"robosuite/{self.task}")
 
@@ -751,3 +752,44 @@ class RobosuiteEnv(RobosuiteWrapper):
         names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
         env.close()
         return names
+
+
+def robomimic_env_args(meta, tasks) -> dict:
+    """robomimic's ``env_args`` of a robosuite dataset written by ``collect-demos``: ``env_name`` is the robosuite
+    env class (a variation such as ``LiftHigh`` runs in ``Lift``; its name goes to ``task_variation``), and
+    ``env_kwargs`` hold the robots, the default composite controller config, the cameras and image size, so
+    ``robosuite.make(env_name, **env_kwargs)`` builds it (registered with
+    :func:`torchrl_skills.data.hdf5.register_robomimic_env_args`).
+
+    Raises:
+        ValueError: a dataset of several tasks (robomimic's env_args describe one env).
+    """
+    env = meta.get("env")
+    import robosuite
+
+    names = sorted({t["name"].split("/", 1)[-1] for t in tasks.values()})
+    if len(names) != 1:
+        raise ValueError(f"robomimic's env_args describe one env, but the dataset holds the tasks {names}: export one "
+                         "task at a time (export_robomimic(ds.filter(tasks=[name]), ...))")
+    robot = env.get("robot") or "Panda"
+    cameras = list(env.get("cameras") or [])
+    size = int(env.get("image_size") or 84)
+    try:
+        controller = robosuite.load_composite_controller_config(controller=None, robot=robot)
+    except Exception:  # noqa: BLE001 - older robosuite: let robosuite.make pick its default
+        controller = None
+    kwargs = {"robots": [robot], "has_renderer": False, "has_offscreen_renderer": bool(cameras),
+              "use_camera_obs": bool(cameras), "camera_names": cameras or ["agentview"], "camera_heights": size,
+              "camera_widths": size, "ignore_done": True, "reward_shaping": False, "control_freq": 20}
+    if controller is not None:
+        kwargs["controller_configs"] = controller
+    out = {"env_name": robosuite_env_name(names[0]), "type": 1, "env_version": robosuite.__version__,
+           "env_kwargs": kwargs}
+    if out["env_name"] != names[0]:
+        out["task_variation"] = names[0]
+    return out
+
+
+
+
+register_robomimic_env_args("robosuite", robomimic_env_args)

@@ -18,7 +18,7 @@ from torchrl.envs.transforms import CatTensors, Compose, Resize, ToTensorImage, 
 
 from torchrl_skills import keys
 
-__all__ = ["make_transforms", "RandomShift"]
+__all__ = ["make_transforms", "RandomShift", "PadObservation"]
 
 
 class RandomShift(Transform):
@@ -142,3 +142,44 @@ def make_transforms(
     if state_keys and state_keys != [out_key]:
         transforms.append(CatTensors(in_keys=state_keys, out_key=out_key, del_keys=False, sort=False))
     return Compose(*transforms)
+
+
+class PadObservation(Transform):
+    """Zero-pad a 1-d observation entry to ``size`` (e.g. object states of different tasks to one width).
+
+    Multitask demos need one schema: robosuite's ``object-state`` is 10-d in Lift, 14-d in PickPlace* and 23-d in
+    Stack, so collection and evaluation envs both pad it to the largest.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_skills import keys
+        >>> t = PadObservation(keys.OBJECT_STATE, 5)
+        >>> t(TensorDict({keys.OBJECT_STATE: torch.ones(2, 3)}, [2]))[keys.OBJECT_STATE].tolist()
+        [[1.0, 1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 1.0, 0.0, 0.0]]
+    """
+
+    def __init__(self, key=keys.OBJECT_STATE, size: int = 0):
+        if size < 1:
+            raise ValueError(f"PadObservation: size must be >= 1, got {size}")
+        super().__init__(in_keys=[key], out_keys=[key])
+        self.size = int(size)
+
+    def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
+        n = obs.shape[-1]
+        if n > self.size:
+            raise ValueError(f"PadObservation: {self.in_keys[0]!r} has {n} dims, more than size={self.size}; raise the size")
+        if n == self.size:
+            return obs
+        return torch.cat([obs, obs.new_zeros(*obs.shape[:-1], self.size - n)], -1)
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        from torchrl.data.tensor_specs import Unbounded
+
+        key = self.in_keys[0]
+        spec = observation_spec[key]
+        observation_spec[key] = Unbounded(shape=(*spec.shape[:-1], self.size), dtype=spec.dtype, device=spec.device)
+        return observation_spec

@@ -275,7 +275,7 @@ def main(argv=None) -> int:
     log_path = run_log_path(cfg)
     fresh_dir = log_path.parent if log_path is not None and not log_path.parent.exists() else None
     try:
-        from torchrl_skills.utils.training import check_config_devices
+        from torchrl_skills.training import check_config_devices
 
         check_config_devices(cfg)  # before any work: optim.device=cuda on a CPU machine is one line, not a traceback
         with _run_log(cfg, args.job):

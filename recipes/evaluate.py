@@ -178,7 +178,7 @@ def checkpoint_kind(path, epoch: int = 0) -> tuple[str, Path]:
         ValueError: a checkpoint of no kind this job evaluates.
     """
     from torchrl_skills.utils.checkpoint import read_checkpoint
-    from torchrl_skills.utils.training import resolve_checkpoint
+    from torchrl_skills.training import resolve_checkpoint
 
     ckpt = resolve_checkpoint(path, epoch)
     kind = read_checkpoint(ckpt, map_location="cpu", mmap=True).get("kind")  # the loader reads the weights once
@@ -265,9 +265,9 @@ def task_ids(cfg: EvaluateConfig, model_config, payload: dict) -> dict[str, int 
 def make_task_env(task: str, cameras: tuple, image_size: int, max_steps: int, object_state_dim: int,
                   task_id: int | None, seed: int, policy):
     """The evaluation env of one registry task with the policy's recurrent transforms (picklable through
-    :func:`functools.partial`). robosuite / MetaWorld: :func:`~torchrl_skills.utils.training.make_eval_env`; LIBERO:
+    :func:`functools.partial`). robosuite / MetaWorld: :func:`~torchrl_skills.training.make_eval_env`; LIBERO:
     :class:`~torchrl_skills.envs.libero.LiberoEnv` with the protocol's settle steps, ``max_steps`` and the task id."""
-    from torchrl_skills.utils.training import EvalConfig, make_eval_env
+    from torchrl_skills.training import EvalConfig, make_eval_env
 
     ev = EvalConfig(task=task, num_rollouts=1, max_steps=max_steps, cameras=list(cameras), image_size=image_size,
                     object_state_dim=object_state_dim, seed=seed)
@@ -296,7 +296,7 @@ def main(cfg: EvaluateConfig) -> dict:
     from torchrl_skills.evaluation.distributed import ShardedEvaluator
     from torchrl_skills.evaluation.metrics import segment_statistics
     from torchrl_skills.evaluation.stats import wilson_interval
-    from torchrl_skills.utils.training import OptimConfig, start_run
+    from torchrl_skills.training import OptimConfig, start_run
 
     start = time.time()
     for task in cfg.tasks:  # every name before any work

@@ -25,12 +25,11 @@ from pathlib import Path
 from typing import ClassVar
 
 from torchrl_skills.recipes.pretrain_prise import tokenizer_path
-from torchrl_skills.recipes.pretrain_skills import _check_task_ids
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
-from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, model_config_from,
-    open_demos, results_from_history, start_run, validation_loader,
+from torchrl_skills.training import (
+    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, check_task_ids, evaluation_hook, fit_model,
+    load_model_checkpoint, model_config_from, open_demos, results_from_history, start_run, validation_loader,
 )
 
 log = logging.getLogger(__name__)
@@ -58,7 +57,7 @@ class TokenLossConfig:
 @dataclass
 class FinetunePriseConfig(FinetuneRunConfig):
     """finetune-prise: a pretrained PRISE run + one held-out task in, success per epoch out (the shared fields:
-    :class:`~torchrl_skills.utils.training.FinetuneRunConfig`; ``pretrained`` is a pretrain-prise checkpoint file or
+    :class:`~torchrl_skills.training.FinetuneRunConfig`; ``pretrained`` is a pretrain-prise checkpoint file or
     run directory, whose tokenizers/ must be next to checkpoints/)."""
 
     _job: ClassVar[str] = "finetune-prise"
@@ -148,7 +147,7 @@ def main(cfg: FinetunePriseConfig) -> dict:
     if tokenizer is not None and is_main():
         tokenizer.save(run_dir / "tokenizer.json")  # so that load_prise_model reads this run's checkpoints too
     ds = open_demos(cfg.data)
-    _check_task_ids(ds, model.config.num_tasks, "the pretrained model's config")
+    check_task_ids(ds, model.config.num_tasks, "the pretrained model's config")
     task_name = cfg.eval.dataset_task or cfg.data.tasks[0]
     task_id = ds.task_id(task_name)
     loss = PriseTokenLoss(model, tokenizer=tokenizer, **dataclasses.asdict(cfg.loss))

@@ -22,12 +22,12 @@ from pathlib import Path
 from typing import ClassVar
 
 from torchrl_skills import keys
-from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _check_task_ids, paper_optim
+from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, paper_optim
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
-from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, model_config_from,
-    open_demos, results_from_history, start_run, validation_loader,
+from torchrl_skills.training import (
+    DataConfig, EvalConfig, FinetuneRunConfig, LogConfig, OptimConfig, check_task_ids, evaluation_hook, fit_model,
+    load_skill_model, open_demos, results_from_history, start_run, validation_loader,
 )
 
 log = logging.getLogger(__name__)
@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 @dataclass
 class FinetuneSkillsConfig(FinetuneRunConfig):
     """finetune-skills: a pretrained checkpoint + one held-out task in, success per epoch out (the shared fields:
-    :class:`~torchrl_skills.utils.training.FinetuneRunConfig`)."""
+    :class:`~torchrl_skills.training.FinetuneRunConfig`)."""
 
     _job: ClassVar[str] = "finetune-skills"
 
@@ -79,14 +79,6 @@ def paper() -> FinetuneSkillsConfig:
 PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper}
 
 
-def load_skill_model(path, epoch: int = 0, device="cpu"):
-    """Rebuild the skill model of a pretrain-skills checkpoint (its config is stored inside); returns (model, payload)."""
-    from torchrl_skills.modules.skills import SkillModelConfig, make_skill_model
-
-    return load_model_checkpoint(path, "skills", lambda c: make_skill_model(model_config_from(SkillModelConfig, c)), epoch=epoch,
-                                 device=device, recipe="pretrain-skills")
-
-
 def main(cfg: FinetuneSkillsConfig) -> dict:
     """Finetune + evaluate; returns success per evaluated epoch, its mean over epochs and skill statistics."""
     from torchrl_skills.evaluation.plots import plot_success_curve
@@ -98,7 +90,7 @@ def main(cfg: FinetuneSkillsConfig) -> dict:
     model, payload = load_skill_model(cfg.pretrained, cfg.pretrained_epoch, cfg.optim.device)
     seed_everything(cfg.optim.seed)  # the data order / sampling noise do not depend on what loading consumed
     ds = open_demos(cfg.data)
-    _check_task_ids(ds, model.config.num_tasks, "the pretrained model's config")
+    check_task_ids(ds, model.config.num_tasks, "the pretrained model's config")
     task_name = cfg.eval.dataset_task or cfg.data.tasks[0]
     task_id = ds.task_id(task_name)
     loss = ParameterizedSkillLoss.from_model(model, finetune=True, **dataclasses.asdict(cfg.loss))

@@ -23,10 +23,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from torchrl_skills.modules.prise import PriseModelConfig
-from torchrl_skills.recipes.pretrain_skills import _check_task_ids
 from torchrl_skills.utils import make_logger
 from torchrl_skills.utils.distributed import is_main
-from torchrl_skills.utils.training import DataConfig, LogConfig, OptimConfig, fit_model, open_demos, start_run, validation_loader
+from torchrl_skills.training import (
+    DataConfig, LogConfig, OptimConfig, check_task_ids, fit_model, open_demos, start_run, validation_loader,
+)
 
 log = logging.getLogger(__name__)
 
@@ -218,7 +219,7 @@ def main(cfg: PretrainPriseConfig) -> dict:
     start = time.time()
     run_dir = start_run(cfg)
     ds = open_demos(cfg.data)
-    _check_task_ids(ds, cfg.model.num_tasks, "model")
+    check_task_ids(ds, cfg.model.num_tasks, "model")
     log.info("pretrain-prise: %d episodes, %d steps", ds.num_episodes, ds.num_steps)
     model = make_prise_model(cfg.model).to(cfg.optim.device)
     fit_input_normalization(model, ds)  # the training demos' statistics, stored in every checkpoint

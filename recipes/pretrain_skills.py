@@ -25,10 +25,11 @@ import torch
 from torchrl_skills import keys
 from torchrl_skills.utils import make_logger
 from torchrl_skills.utils.distributed import is_main
-from torchrl_skills.utils.training import (
-    ActingConfig, DataConfig, LogConfig, OptimConfig, acting_report, fit_model, format_acting, open_demos,
-    open_validation_demos, start_run, validation_loader,
+from torchrl_skills.training import (
+    ActingConfig, DataConfig, LogConfig, OptimConfig, acting_report, check_task_ids, fit_model, load_bc_model,
+    open_demos, open_validation_demos, start_run, validation_loader,
 )
+from torchrl_skills.evaluation.report import format_acting
 
 log = logging.getLogger(__name__)
 
@@ -215,15 +216,8 @@ def libero_smoke() -> PretrainSkillsConfig:
 PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper, "libero90": libero90, "libero-smoke": libero_smoke}
 
 
-def _check_task_ids(ds, num_tasks: int, where: str) -> None:
-    if num_tasks <= 0:
-        return
-    top = max(ds.episode_task_ids)
-    if top >= num_tasks:
-        raise ValueError(
-            f"{ds.root}: task ids go up to {top} but {where}.num_tasks={num_tasks}; set {where}.num_tasks="
-            f"{len(ds.metadata['tasks'])} (the dataset's task table size)"
-        )
+#: kept for the recipes that import it from here
+_check_task_ids = check_task_ids
 
 
 def posterior_skill_sequences(model, batch) -> list[torch.Tensor]:
@@ -292,12 +286,11 @@ def segmentation_report(model, ds, run_dir: Path, num_demos: int, name: str = "s
 
 
 def pretrained_acting(model, cfg: PretrainSkillsConfig, ds, run_dir: Path) -> dict:
-    """:func:`~torchrl_skills.utils.training.acting_report` of the pretrained model (with the BC run of
+    """:func:`~torchrl_skills.training.acting_report` of the pretrained model (with the BC run of
     ``cfg.acting.bc`` as the reference), logged and written to ``<run_dir>/acting.json``."""
     import json
     import os
 
-    from torchrl_skills.recipes.train_bc import load_bc_model
     from torchrl_skills.utils.config import json_safe
 
     bc = load_bc_model(cfg.acting.bc, device=cfg.optim.device)[0] if cfg.acting.bc else None

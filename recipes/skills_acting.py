@@ -4,7 +4,7 @@
 
 Collects (or reads) demos of the pretraining tasks, with ``train_demos`` training and ``val_demos`` validation
 demos per task. Then, for each seed, it pretrains multitask BC (the reference) and every skill-model variant on
-the training demos, and measures each one as a policy (:func:`~torchrl_skills.utils.training.acting_report`):
+the training demos, and measures each one as a policy (:func:`~torchrl_skills.training.acting_report`):
 
 * closed-loop success on the ``acting.tasks`` (pretraining tasks, in distribution), ``acting.num_rollouts`` rollouts
   per task from the same initial states for every method;
@@ -32,7 +32,6 @@ import dataclasses
 import io
 import json
 import logging
-import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -41,7 +40,8 @@ from pathlib import Path
 from torchrl_skills.modules.bc import BCModelConfig
 from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model
 from torchrl_skills.utils.config import apply_overrides, json_safe, save_config
-from torchrl_skills.utils.training import ActingConfig, DataConfig, LogConfig, OptimConfig
+from torchrl_skills.evaluation.report import acting_study_summary, format_acting_study, plot_acting_study
+from torchrl_skills.training import ActingConfig, DataConfig, LogConfig, OptimConfig
 
 log = logging.getLogger(__name__)
 
@@ -262,8 +262,9 @@ def _run_cell(cfg: SkillsActingConfig, method: str, variant: Variant | None, see
     from torchrl_skills.envs.registry import dataset_task_name
     from torchrl_skills.evaluation.acting import bc_acting_diagnostics
     from torchrl_skills.recipes import finetune_skills, pretrain_skills, train_bc
-    from torchrl_skills.utils.training import (acting_report, acting_tasks, closed_loop_success, open_demos,
-                                               open_validation_demos)
+    from torchrl_skills.training import (
+        acting_report, acting_tasks, closed_loop_success, open_demos, open_validation_demos,
+    )
 
     start = time.time()
     names = {t["name"] for t in DemoDataset.open(demos).metadata["tasks"]}
@@ -356,164 +357,10 @@ def _rows(cells: list[dict]) -> list[dict]:
     return rows
 
 
-def summarize(rows: list[dict], *, reference: str = "bc", n_boot: int = 2000, seed: int = 0) -> dict:
-    """Per method: successes pooled over seeds per task and over tasks (Wilson 95 %), the mean of the per-seed
-    success over tasks with a bootstrap interval over seeds (rollouts resampled within each seed and task), the
-    ratio of its pooled success to the reference's (bootstrap interval over seeds, paired by seed), and the
-    exact sign-flip test of (method − reference) over the (seed, task) cells.
-
-    Examples:
-        >>> rows = [dict(method=m, seed=s, task="t", successes=k, rollouts=10) for m, s, k in
-        ...         [("bc", 1, 8), ("bc", 2, 6), ("a", 1, 4), ("a", 2, 5)]]
-        >>> out = summarize(rows, n_boot=200)
-        >>> out["a"]["pooled"]["successes"], round(out["a"]["ratio"], 3)
-        (9, 0.643)
-    """
-    import numpy as np
-
-    from torchrl_skills.evaluation.stats import paired_test, wilson_interval
-
-    by: dict = {}
-    for r in rows:
-        by.setdefault(r["method"], {}).setdefault(int(r["seed"]), {})[r["task"]] = (int(r["successes"]), int(r["rollouts"]))
-    rng = np.random.default_rng(seed)
-
-    def replicates(method):
-        """Bootstrap replicates of the pooled success: seeds with replacement, rollouts within each cell."""
-        seeds = sorted(by[method])
-        cells = [[by[method][s][t] for t in sorted(by[method][s])] for s in seeds]
-        out = np.empty(n_boot)
-        pick = rng.integers(0, len(seeds), size=(n_boot, len(seeds)))
-        for b in range(n_boot):
-            k = n = 0
-            for i in pick[b]:
-                for succ, roll in cells[i]:
-                    k += rng.binomial(roll, succ / roll)
-                    n += roll
-            out[b] = k / n
-        return out, pick
-
-    summary = {}
-    ref_reps = None
-    for method in [reference] + [m for m in by if m != reference]:
-        if method not in by:
-            continue
-        cells = by[method]
-        tasks = sorted({t for s in cells.values() for t in s})
-        per_task = {}
-        for t in tasks:
-            k = sum(cells[s][t][0] for s in cells if t in cells[s])
-            n = sum(cells[s][t][1] for s in cells if t in cells[s])
-            per_task[t] = {"successes": k, "rollouts": n, "success": k / n, "ci": list(wilson_interval(k, n))}
-        k = sum(v["successes"] for v in per_task.values())
-        n = sum(v["rollouts"] for v in per_task.values())
-        per_seed = {s: sum(c[0] for c in cells[s].values()) / sum(c[1] for c in cells[s].values()) for s in cells}
-        reps, _ = replicates(method)
-        entry = {"per_task": per_task, "pooled": {"successes": k, "rollouts": n, "success": k / n,
-                                                  "ci": list(wilson_interval(k, n))},
-                 "per_seed": per_seed, "seed_bootstrap_ci": [float(np.quantile(reps, 0.025)), float(np.quantile(reps, 0.975))],
-                 "seeds": len(cells)}
-        if method == reference:
-            ref_reps = reps
-        elif reference in by:
-            ref = summary[reference]["pooled"]["success"]
-            entry["ratio"] = (k / n) / ref if ref else math.nan
-            ratio_reps = reps / np.where(ref_reps > 0, ref_reps, np.nan)
-            finite = ratio_reps[np.isfinite(ratio_reps)]
-            entry["ratio_ci"] = ([float(np.quantile(finite, 0.025)), float(np.quantile(finite, 0.975))]
-                                 if finite.size else [math.nan, math.nan])
-            shared = sorted((s, t) for s in cells for t in cells[s] if s in by[reference] and t in by[reference][s])
-            if shared:
-                a = [cells[s][t][0] / cells[s][t][1] for s, t in shared]
-                b = [by[reference][s][t][0] / by[reference][s][t][1] for s, t in shared]
-                pt = paired_test(a, b, method="permutation")
-                entry["paired"] = {"n_pairs": pt["n_pairs"], "mean_diff": pt["mean_diff"], "p": pt["p_value"]}
-        summary[method] = entry
-    return summary
-
-
-def _mean(values):
-    vals = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
-    return sum(vals) / len(vals) if vals else math.nan
-
-
-def format_table(summary: dict, rows: list[dict], *, reference: str = "bc", target: float = 0.9,
-                 markdown: bool = False) -> str:
-    """The ablation table: per task and pooled success (Wilson 95 %), the seeds' bootstrap interval, the ratio to
-    the reference, the paired test and the teacher-forced scores of the acting path (means over seeds)."""
-    tasks = sorted({r["task"] for r in rows})
-    head = (["method"] + [t.rsplit("/", 1)[-1] for t in tasks]
-            + ["pooled [Wilson 95%]", "seeds' 95% CI", f"/ {reference} [95% CI]", "paired p", "arm MSE", "gripper",
-               "|c|>0.99", "action spread"])
-    lines = [head]
-    for m, s in summary.items():
-        mr = [r for r in rows if r["method"] == m]
-        p = s["pooled"]
-        ratio = (f"{s['ratio']:.2f} [{s['ratio_ci'][0]:.2f}, {s['ratio_ci'][1]:.2f}]"
-                 if "ratio" in s and not math.isnan(s["ratio"]) else ("1" if m == reference else "n/a"))
-        spread = _mean(r["action_segment_std"] for r in mr)
-        demo = _mean(r["demo_action_segment_std"] for r in mr)
-        lines.append(
-            [m] + [f"{s['per_task'][t]['successes']}/{s['per_task'][t]['rollouts']} [{s['per_task'][t]['ci'][0]:.2f}, "
-                   f"{s['per_task'][t]['ci'][1]:.2f}]" if t in s["per_task"] else "-" for t in tasks]
-            + [f"{p['success']:.2f} [{p['ci'][0]:.2f}, {p['ci'][1]:.2f}]",
-               f"[{s['seed_bootstrap_ci'][0]:.2f}, {s['seed_bootstrap_ci'][1]:.2f}]", ratio,
-               f"{s['paired']['p']:.3f}" if "paired" in s else "-",
-               f"{_mean(r['arm_mse'] for r in mr):.4f}", f"{_mean(r['gripper_agreement'] for r in mr):.3f}",
-               "-" if math.isnan(_mean(r["c_saturated"] for r in mr)) else f"{_mean(r['c_saturated'] for r in mr):.2f}",
-               "-" if math.isnan(spread) else f"{spread:.3f} / {demo:.3f}"])
-    if markdown:
-        out = ["| " + " | ".join(lines[0]) + " |", "|" + "---|" * len(lines[0])]
-        out += ["| " + " | ".join(r) + " |" for r in lines[1:]]
-        text = "\n".join(out)
-    else:
-        widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
-        text = "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in lines)
-    reached = [m for m, s in summary.items() if m != reference and s.get("ratio", 0) >= target]
-    text += (f"\n\nReaching >= {target:g} x {reference}'s pooled success: {', '.join(reached) if reached else 'none'}. "
-             "arm MSE and gripper agreement: teacher-forced on the validation demos along the acting path (π^K's "
-             "skill and π^Z's mean z for skills); action spread: π^A's arm action std within q's segments / the "
-             "demos' own.")
-    return text
-
-
-def plot(summary: dict, path: Path, *, reference: str = "bc") -> Path:
-    """Bars of the success per task and pooled, with Wilson 95 % intervals, one group per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    methods = list(summary)
-    tasks = sorted({t for s in summary.values() for t in s["per_task"]}) + ["pooled"]
-    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(methods) * len(tasks) / 2 + 2), 3.6))
-    width = 0.8 / len(tasks)
-    for j, t in enumerate(tasks):
-        xs, ys, lo, hi = [], [], [], []
-        for i, m in enumerate(methods):
-            e = summary[m]["pooled"] if t == "pooled" else summary[m]["per_task"].get(t)
-            if e is None:
-                continue
-            xs.append(i + (j - (len(tasks) - 1) / 2) * width)
-            ys.append(e["success"])
-            lo.append(e["success"] - e["ci"][0])
-            hi.append(e["ci"][1] - e["success"])
-        ax.bar(xs, ys, width, yerr=[lo, hi], capsize=2, label=t.rsplit("/", 1)[-1])
-    if reference in summary:
-        ax.axhline(0.9 * summary[reference]["pooled"]["success"], color="k", ls="--", lw=0.8,
-                   label=f"0.9 x {reference} pooled")
-    ax.set_xticks(range(len(methods)), methods, rotation=30, ha="right")
-    ax.set_ylabel("success (Wilson 95%)")
-    ax.set_ylim(0, 1.05)
-    ax.set_title("Closed loop on pretraining tasks (in distribution)")
-    ax.legend(fontsize=7, ncol=len(tasks) + 1, loc="upper right")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+# the ablation's statistics, table and figure live in torchrl_skills.evaluation.report
+summarize = acting_study_summary
+format_table = format_acting_study
+plot = plot_acting_study
 
 
 def main(cfg: SkillsActingConfig) -> dict:

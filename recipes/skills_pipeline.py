@@ -35,15 +35,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
 
 from torchrl_skills import keys
 from torchrl_skills.modules.bc import BCModelConfig
 from torchrl_skills.recipes import finetune_prise, finetune_skills, pretrain_prise, pretrain_skills, train_bc
 from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model, paper_optim
 from torchrl_skills.utils import save_config
-from torchrl_skills.utils.training import (
-    ActingConfig, DataConfig, EvalConfig, LogConfig, OptimConfig, PadObservation, epoch_lines, format_acting,
+from torchrl_skills.training import ActingConfig, DataConfig, EvalConfig, LogConfig, OptimConfig, epoch_lines
+from torchrl_skills.evaluation.report import (
+    compare_to_reference, format_acting, format_comparison, format_table1, paired_tests, results_markdown,
+    table_summaries,
 )
 
 log = logging.getLogger(__name__)
@@ -488,7 +489,7 @@ def _eval_cfg(cfg: SkillsPipelineConfig, task: str, dataset_task: str = "", ds=N
     """The evaluation of one held-out task: max_steps capped by the task's horizon and, with ``ds`` (the demos) and
     ``eval.step_margin``, by that many times the task's longest demo."""
     from torchrl_skills.envs.registry import get_task
-    from torchrl_skills.utils.training import demo_step_cap
+    from torchrl_skills.training import demo_step_cap
 
     spec = get_task(task)
     ev = copy.deepcopy(cfg.eval)
@@ -665,12 +666,10 @@ def main(cfg: SkillsPipelineConfig) -> dict:
 
     # --- statistics, figures and table
     log.info("skills-pipeline stage 4/4: statistics, figures, results.md")
-    summary = _summaries(table, cfg.bootstrap)
-    paired = _paired_tests(table, cfg, pts)
+    summary = table_summaries(table, cfg.bootstrap)
+    paired = paired_tests(table, [(_label(cfg.compare[0], pt, pts), _label(cfg.compare[1], pt, pts)) for pt in pts])
     comparison = {}
     if cfg.compare_to and len(table):
-        from torchrl_skills.evaluation.report import compare_to_reference, format_comparison
-
         comparison = compare_to_reference(table, ResultsTable.from_csv(cfg.compare_to), n_boot=cfg.bootstrap)
         comparison["text"] = format_comparison(comparison)
         comparison["reference"] = cfg.compare_to
@@ -685,21 +684,20 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     rollout_segments = {f"{_short(k[1])}/{k[3]}/{k[0]}": o.get("rollout_segments", {})
                         for k, o in finetune_out.items() if k[2] == "skills"}
     timings["total_s"] = round(time.time() - start, 1)
-    text = _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent.totals(), acting)
-    if comparison:
-        text += (f"\n## Against the reference run `{cfg.compare_to}`\n\n```\n{comparison['text']}\n```\n")
-    if missing:
-        text += f"\n**Partial**: {len(missing)} of {len(cells)} cells have not finished: {', '.join(missing)}.\n"
+    text = results_markdown(table, summary, paired, train_tasks=cfg.collect.train_tasks,
+                            heldout_tasks=cfg.collect.heldout_tasks, seeds=cfg.seeds, num_rollouts=cfg.eval.num_rollouts,
+                            seg=seg, acting=acting, collected=collected, timings=timings, spent=spent.totals(),
+                            comparison=comparison, missing=missing, num_cells=len(cells))
     tmp = run / "results.md.tmp"
     tmp.write_text(text)
     os.replace(tmp, run / "results.md")
-    log.info("skills-pipeline results:\n%s", _format_table(table, summary, paired) if len(table) else "(no evaluations)")
+    log.info("skills-pipeline results:\n%s", format_table1(table, summary, paired) if len(table) else "(no evaluations)")
     if acting:
         log.info("skills-pipeline acting diagnostics (pretrained, no finetuning):\n%s", format_acting(acting))
     return {
         "summary": summary,
         "paired": paired,
-        "table": ((_format_table(table, summary, paired) if len(table) else "")
+        "table": ((format_table1(table, summary, paired) if len(table) else "")
                   + (f"\n\nacting diagnostics (pretrained, no finetuning):\n{format_acting(acting)}" if acting else "")),
         "pretrain_segments": seg,
         "acting": acting,
@@ -714,10 +712,10 @@ def main(cfg: SkillsPipelineConfig) -> dict:
 
 def _acting(cfg: SkillsPipelineConfig, run: Path, pre_seeds: list[int], data, names: set[str]) -> dict:
     """The acting diagnostics of the pretrained skill model and BC of every pretraining seed
-    (:func:`~torchrl_skills.utils.training.acting_report`), each seed's cached in ``<run>/acting/seed<s>.json``; the
+    (:func:`~torchrl_skills.training.acting_report`), each seed's cached in ``<run>/acting/seed<s>.json``; the
     closed-loop counts are pooled over seeds (``"closed_loop"``), and ``"per_seed"`` keeps each report."""
     from torchrl_skills.utils.config import json_safe
-    from torchrl_skills.utils.training import acting_report, open_demos, open_validation_demos
+    from torchrl_skills.training import acting_report, open_demos, open_validation_demos
 
     if not {"skills", "bc"} <= set(cfg.methods):
         return {}
@@ -772,67 +770,6 @@ def _acting(cfg: SkillsPipelineConfig, run: Path, pre_seeds: list[int], data, na
     return out
 
 
-def _summaries(table, n_boot: int) -> dict:
-    """Per method: Table 1's mean success / T-CV / S-CV / per-task means plus their bootstrap 95 % intervals, and
-    the Wilson 95 % interval of all the method's rollouts pooled (``ci_pooled_wilson``, with ``successes``).
-
-    The pooled interval is what the table shows for the mean when the bootstrap one is a point: when every rollout
-    of the row failed (or every one succeeded), every replicate is 0 (or 1), which says nothing about how low the
-    rate may be; ``wilson_interval(0, n)`` gives ``[0, z^2 / (n + z^2)]``. Pooling ignores the seed clustering, which
-    only matters when seeds differ, and here they do not."""
-    from torchrl_skills.evaluation.stats import table1_bootstrap, wilson_interval
-
-    out = {}
-    for m in table.methods():
-        s = table.summary(m)
-        boot = table1_bootstrap(table, m, n_boot=n_boot, seed=0)
-        rows = table.filter(method=m).records
-        rollouts = int(sum(r.num_rollouts for r in rows))
-        successes = int(round(sum(r.success * r.num_rollouts for r in rows)))
-        out[m] = {
-            "mean_success": s["mean_success"], "t_cv": s["t_cv"], "s_cv": s["s_cv"], "per_task": s["per_task"],
-            "num_tasks": s["num_tasks"], "num_seeds": s["num_seeds"],
-            "rollouts": rollouts, "successes": successes, "evaluations": len(rows),
-            "ci": {k: [boot[k]["low"], boot[k]["high"]] for k in ("mean_success", "t_cv", "s_cv")},
-            "ci_pooled_wilson": list(wilson_interval(successes, rollouts)) if rollouts else [math.nan, math.nan],
-        }
-    return out
-
-
-def _degenerate(pair) -> bool:
-    """A bootstrap interval that is a single point (every replicate equal)."""
-    lo, hi = pair
-    return lo is not None and hi is not None and not math.isnan(lo) and lo == hi
-
-
-def _paired_tests(table, cfg: SkillsPipelineConfig, pts: list[int]) -> dict:
-    """Paired tests of cfg.compare[0] against cfg.compare[1] over (task, seed) cells (success averaged over the
-    evaluated epochs, as Table 1's mean), at each PT: exact sign-flip permutation test and Wilcoxon signed-rank."""
-    from torchrl_skills.evaluation.stats import paired_test
-
-    a, b = cfg.compare
-    out = {}
-    for pt in pts:
-        la, lb = _label(a, pt, pts), _label(b, pt, pts)
-        if la not in table.methods() or lb not in table.methods():
-            continue
-        xa = {(t, s): v for t, seeds in table.per_task_seed(la).items() for s, v in seeds.items()}
-        xb = {(t, s): v for t, seeds in table.per_task_seed(lb).items() for s, v in seeds.items()}
-        keys_ = sorted(set(xa) & set(xb))
-        if not keys_:
-            continue
-        va, vb = [xa[k] for k in keys_], [xb[k] for k in keys_]
-        perm = paired_test(va, vb, method="permutation")
-        entry = {"a": la, "b": lb, "n_pairs": perm["n_pairs"], "mean_diff": perm["mean_diff"],
-                 "p_permutation": perm["p_value"]}
-        try:
-            entry["p_wilcoxon"] = paired_test(va, vb, method="wilcoxon")["p_value"]
-        except (ImportError, ValueError):
-            entry["p_wilcoxon"] = float("nan")
-        out[f"{la} vs {lb}"] = entry
-    return out
-
-
 def _segmentation(pretrain_dir: Path, demos: Path, cfg: SkillsPipelineConfig, path: Path, names: set[str]) -> dict:
     """Figure 2 and the segmentation scores from the pretrained skill model, over the demos of every task (its
     validation demos when ``cfg.val_demos``)."""
@@ -847,40 +784,6 @@ def _segmentation(pretrain_dir: Path, demos: Path, cfg: SkillsPipelineConfig, pa
         ds = ds.demo_range(start, start + cfg.val_demos)
     n = len(tasks)
     return pretrain_skills.segmentation_report(model, ds, path.parent, num_demos=min(n, 8), name=path.name)
-
-
-def _fmt(x, digits: int = 2) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
-
-
-def _ci(pair) -> str:
-    lo, hi = pair
-    return "n/a" if lo is None or hi is None or math.isnan(lo) or math.isnan(hi) else f"[{lo:.2f}, {hi:.2f}]"
-
-
-def _format_table(table, summary: dict, paired: dict) -> str:
-    """Plain-text Table 1: per-task success, mean with its 95 % interval, T-CV, S-CV; then the paired tests."""
-    tasks = list(dict.fromkeys(r.task for r in table.records))
-    head = ["method"] + [_short(t) for t in tasks] + ["Mean [95% CI]", "T-CV [95% CI]", "S-CV [95% CI]", "rollouts"]
-    lines = [head]
-    pooled = []
-    for m, s in summary.items():
-        mean_ci = _ci(s["ci"]["mean_success"])
-        if _degenerate(s["ci"]["mean_success"]):
-            mean_ci = _ci(s["ci_pooled_wilson"]) + "W"
-            pooled.append(f"{m} ({s['successes']}/{s['rollouts']})")
-        lines.append([m] + [_fmt(s["per_task"].get(t)) for t in tasks] + [
-            f"{_fmt(s['mean_success'])} {mean_ci}", f"{_fmt(s['t_cv'])} {_ci(s['ci']['t_cv'])}",
-            f"{_fmt(s['s_cv'])} {_ci(s['ci']['s_cv'])}", str(s["rollouts"])])
-    widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
-    text = "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in lines)
-    if pooled:
-        text += ("\nW: the bootstrap interval of the mean is a single point (every rollout has the same outcome); shown "
-                 "instead is the Wilson 95% interval of all rollouts pooled: " + ", ".join(pooled))
-    for name, p in paired.items():
-        text += (f"\npaired test {name}: mean difference {p['mean_diff']:+.3f} over {p['n_pairs']} (task, seed) pairs, "
-                 f"p = {_fmt(p['p_permutation'], 3)} (exact permutation), {_fmt(p['p_wilcoxon'], 3)} (Wilcoxon)")
-    return text
 
 
 class _SpentTime:
@@ -909,49 +812,6 @@ class _SpentTime:
         return dict(self.data)
 
 
-def _results_markdown(cfg, table, summary, paired, seg, timings, collected, spent=None, acting=None) -> str:
-    held = ", ".join(_short(t) for t in cfg.collect.heldout_tasks)
-    train = cfg.collect.train_tasks
-    train_text = (", ".join(_short(t) for t in train) if len(train) <= 12
-                  else f"{len(train)} tasks ({', '.join(_short(t) for t in train[:2])}, ...)")
-    lines = [
-        "# skills-pipeline results", "",
-        f"Pretraining tasks: {train_text}; held out: {held}; seeds: "
-        f"{cfg.seeds}; {cfg.eval.num_rollouts} rollouts per evaluation.", "",
-        "```", _format_table(table, summary, paired) if len(table) else "(no evaluations)", "```", "",
-        "Mean success averages tasks, seeds and evaluated finetuning epochs (Table 1's convention); T-CV is the "
-        "coefficient of variation of the per-task means, S-CV the per-task CV across seeds averaged over tasks "
-        "(ddof 1). Intervals: percentile bootstrap (seeds within task, rollouts within cell); W: the pooled Wilson "
-        "interval, for a row whose rollouts all have the same outcome.", "",
-    ]
-    if acting:
-        lines += ["## Acting in distribution (pretrained, no finetuning)", "",
-                  "Closed loop on pretraining tasks (the same initial states for both methods; pooled over the "
-                  "pretraining seeds), then the teacher-forced scores of the acting path:", "",
-                  "```", format_acting(acting), "```", ""]
-    if seg:
-        lines += ["## Skill segmentation of the demos (pretrained q, argmax k)", "",
-                  f"mean segment length {seg['mean_segment_length']:.1f} steps, {seg['segments_per_episode']:.1f} "
-                  f"segments per demo, {seg['skills_used']} skills used, usage {[round(u, 2) for u in seg['usage']]}", ""]
-        vp = seg.get("vs_phases")
-        if vp:
-            lines += [f"Against the expert phases: NMI {vp['nmi']:.3f} (random segmentation with the same segment "
-                      f"lengths {vp['random_nmi_mean']:.3f} ± {vp['random_nmi_std']:.3f}), boundary F1 (±{vp['tolerance']} "
-                      f"steps) {vp['f1']:.3f} (random {vp['random_f1_mean']:.3f} ± {vp['random_f1_std']:.3f}), "
-                      f"skills per task {vp['mean_skills_used_per_task']:.1f}.", ""]
-        mech = seg.get("mechanism")
-        if mech:
-            lines += [f"Mechanism: posterior entropy {mech['posterior_entropy']:.3f} nats (log K = {mech['log_k']:.3f}); "
-                      f"π^A NLL {mech['nll']:.3f}, +{mech['delta_zero_z']:.3f} with z = 0, +{mech['delta_swap_skill']:.3f} "
-                      f"with the next skill's z, +{mech['delta_swap_episode']:.3f} with another episode's z; π^K agrees "
-                      f"with q on {100 * mech['prior_agreement']:.1f} % of steps.", ""]
-    versions = collected.get("package_versions") or {}
-    lines += [f"Demos: `{collected.get('root')}`, content hash `{collected.get('content_hash')}` (BLAKE2b of every "
-              f"stored leaf; equal hashes = bit-identical demos); "
-              + ", ".join(f"{k} {v}" for k, v in sorted(versions.items())), "",
-              f"Timings of this invocation (s): {json.dumps(timings)}", ""]
-    if spent:
-        lines += [f"Compute spent on this run directory, summed over {spent.get('invocations', 1)} invocation(s), "
-                  f"parallel ones included (s): " + json.dumps({k: v for k, v in spent.items() if k != "invocations"}),
-                  ""]
-    return "\n".join(lines)
+# the reporting moved to torchrl_skills.evaluation.report; the old private names stay for scripts that used them
+_summaries = table_summaries
+_format_table = format_table1

@@ -34,7 +34,7 @@ import torch
 
 from torchrl_skills.evaluation.task_prediction import INPUTS
 from torchrl_skills.utils import make_logger
-from torchrl_skills.utils.training import DataConfig, LogConfig, open_demos, start_run
+from torchrl_skills.training import DataConfig, LogConfig, open_demos, start_run
 
 log = logging.getLogger(__name__)
 

@@ -21,12 +21,12 @@ import time
 from dataclasses import dataclass, field
 
 from torchrl_skills.modules.bc import BCModelConfig, make_bc_model
-from torchrl_skills.recipes.pretrain_skills import _check_task_ids, paper_optim
+from torchrl_skills.recipes.pretrain_skills import paper_optim
 from torchrl_skills.utils import make_logger, seed_everything
 from torchrl_skills.utils.distributed import is_main
-from torchrl_skills.utils.training import (
-    DataConfig, EvalConfig, LogConfig, OptimConfig, evaluation_hook, fit_model, load_model_checkpoint, model_config_from, open_demos,
-    results_from_history, start_run, validation_loader,
+from torchrl_skills.training import (
+    DataConfig, EvalConfig, LogConfig, OptimConfig, check_task_ids, evaluation_hook, fit_model, load_bc_model,
+    model_config_from, open_demos, results_from_history, start_run, validation_loader,
 )
 
 log = logging.getLogger(__name__)
@@ -144,12 +144,6 @@ def libero_smoke() -> TrainBCConfig:
 PRESETS = {"smoke": smoke, "cpu": cpu, "paper": paper, "libero90": libero90, "libero-smoke": libero_smoke}
 
 
-def load_bc_model(path, epoch: int = 0, device="cpu"):
-    """Rebuild the BC actor of a train-bc checkpoint; returns (actor, payload)."""
-    return load_model_checkpoint(path, "bc", lambda c: make_bc_model(model_config_from(BCModelConfig, c)), epoch=epoch, device=device,
-                                 recipe="train-bc")
-
-
 def main(cfg: TrainBCConfig) -> dict:
     """Train (and, for stage=finetune, evaluate) the BC baseline; returns metrics and success per epoch."""
     from torchrl_skills.evaluation.plots import plot_success_curve
@@ -167,7 +161,7 @@ def main(cfg: TrainBCConfig) -> dict:
         actor = make_bc_model(model_cfg).to(cfg.optim.device)
     seed_everything(cfg.optim.seed)
     ds = open_demos(cfg.data)
-    _check_task_ids(ds, model_cfg.num_tasks, "model")
+    check_task_ids(ds, model_cfg.num_tasks, "model")
     fit_input_normalization(actor, ds)  # a pretrained actor keeps its pretraining statistics
     loss = SequenceBCLoss(actor, gripper_dim=-1 if model_cfg.gripper else None)
     loader = ds.episode_loader(cfg.data.batch_size, shuffle=True, seed=cfg.optim.seed)

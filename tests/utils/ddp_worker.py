@@ -131,7 +131,7 @@ if __name__ == "__main__":
     if os.environ.get("DDP_WORKER_BREAK") == "ddp":
         distributed.wrap_ddp = lambda module, device=None: module
     if os.environ.get("DDP_WORKER_BREAK") == "rng":
-        import torchrl_skills.utils.training as _training
+        import torchrl_skills.training.loop as _training
 
         _training.set_rng_state = lambda state: None
     mode, out = sys.argv[1], Path(sys.argv[2])

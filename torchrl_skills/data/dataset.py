@@ -13,9 +13,8 @@ from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs.transforms import Compose, Transform
 
 from torchrl_skills import keys
-from torchrl_skills.data.integrity import load_checked
+from torchrl_skills.data.integrity import open_storage
 from torchrl_skills.data.transforms import AttachLanguage
-from torchrl_skills.data.writer import CHUNKS_DIR, STORAGE_DIR, read_metadata
 
 __all__ = ["DemoDataset", "DemoStorage", "EpisodeLoader", "EpisodeSliceSampler"]
 
@@ -360,42 +359,7 @@ class DemoDataset:
             ValueError: the dataset is incomplete and ``allow_incomplete`` is False, or it has no episodes.
         """
         root = Path(root)
-        meta = read_metadata(root)
-        episodes = meta["episodes"]
-        if not meta.get("complete"):
-            if not allow_incomplete:
-                raise ValueError(
-                    f"{root}: dataset is incomplete (its writer was not closed; {len(episodes)} complete episodes "
-                    "on disk). Resume writing with DemoWriter(root, resume=True) and close() it, or open it with "
-                    "DemoDataset.open(root, allow_incomplete=True) to read the complete episodes"
-                )
-            if not episodes:
-                raise ValueError(f"{root}: incomplete dataset with no complete episode; nothing to open")
-            schema = meta.get("schema") or {}
-            stored = [e for e in episodes if not e.get("chunk")]
-            old = (load_checked(root / STORAGE_DIR, schema, sum(e["length"] for e in stored), episodes=stored)
-                   if (root / STORAGE_DIR).is_dir() else None)
-            parts = []
-            offset = 0
-            for e in episodes:
-                if e.get("chunk"):
-                    chunk = load_checked(root / CHUNKS_DIR / f"{e['episode']:08d}", schema, e["length"],
-                                         what=f"episode {e['episode']} of", episodes=[e])
-                    parts.append(chunk.to_tensordict())
-                else:
-                    parts.append(old[offset:offset + e["length"]].to_tensordict())
-                    offset += e["length"]
-            logger.warning("%s: opening an incomplete dataset (%d episodes, loaded in memory)", root, len(episodes))
-            return cls(root, meta, torch.cat(parts, 0))
-        if not (root / STORAGE_DIR).is_dir():
-            raise ValueError(f"{root}: the metadata says complete but {root / STORAGE_DIR} is missing; the dataset is "
-                             "corrupted: restore it from a backup or rebuild it")
-        storage = load_checked(root / STORAGE_DIR, meta.get("schema") or {}, meta["num_steps"], episodes=episodes)
-        if storage.batch_size[0] != meta["num_steps"]:
-            raise ValueError(
-                f"{root}: storage holds {storage.batch_size[0]} steps but metadata lists {meta['num_steps']}; "
-                "the dataset is corrupted"
-            )
+        meta, storage = open_storage(root, allow_incomplete=allow_incomplete)
         return cls(root, meta, storage)
 
     def _subset(self, mask_or_positions: torch.Tensor) -> "DemoDataset":

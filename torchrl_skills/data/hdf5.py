@@ -858,49 +858,37 @@ def export_robomimic(
     return path
 
 
+#: suite -> ``fn(metadata, tasks) -> env_args``: how a dataset of that simulator describes its env to robomimic. The
+#: simulator layer registers its own (``torchrl_skills.envs`` registers robosuite's on import): data never imports a
+#: simulator.
+_ENV_ARGS_BUILDERS: dict = {}
+
+
+def register_robomimic_env_args(suite: str, builder) -> None:
+    """Register how the datasets of ``suite`` (``metadata["env"]["suite"]``) describe their env as robomimic
+    ``env_args`` (called by the simulator wrappers; see :func:`robomimic_env_args`)."""
+    _ENV_ARGS_BUILDERS[suite] = builder
+
+
 def robomimic_env_args(meta: Mapping[str, Any], tasks: Mapping[int, dict]) -> dict:
     """robomimic's ``env_args`` for a dataset's metadata: what ``create_env_from_metadata`` rebuilds the env from.
 
-    For a robosuite dataset written by ``collect-demos`` (``metadata["env"]["suite"] == "robosuite"``):
-    ``env_name`` is the robosuite env class (a variation such as ``LiftHigh`` runs in ``Lift``; its name goes
-    to ``task_variation``), and ``env_kwargs`` hold the robots, the default composite controller
-    config, the cameras and image size, so ``robosuite.make(env_name, **env_kwargs)`` builds it. Other metadata
-    keeps ``metadata["env"]`` as the name.
+    A dataset whose ``metadata["env"]`` names a simulator suite gets that suite's registered builder
+    (:func:`register_robomimic_env_args`; robosuite's, in :mod:`torchrl_skills.envs.robosuite`, gives the env class,
+    robots, controller and cameras). Other metadata keeps ``metadata["env"]`` as the name.
 
     Raises:
-        ValueError: a robosuite dataset of several tasks (robomimic's env_args describe one env).
+        ValueError: a simulator dataset whose suite has no registered builder (the message says what to import).
     """
     env = meta.get("env")
-    if not (isinstance(env, Mapping) and env.get("suite") == "robosuite"):
-        name = env if isinstance(env, str) else "unknown"
-        return {"env_name": name, "type": 1, "env_kwargs": dict(meta.get("env_kwargs") or {})}
-    import robosuite
-
-    from torchrl_skills.envs.robosuite import robosuite_env_name
-
-    names = sorted({t["name"].split("/", 1)[-1] for t in tasks.values()})
-    if len(names) != 1:
-        raise ValueError(f"robomimic's env_args describe one env, but the dataset holds the tasks {names}: export one "
-                         "task at a time (export_robomimic(ds.filter(tasks=[name]), ...))")
-    robot = env.get("robot") or "Panda"
-    cameras = list(env.get("cameras") or [])
-    size = int(env.get("image_size") or 84)
-    try:
-        controller = robosuite.load_composite_controller_config(controller=None, robot=robot)
-    except Exception:  # noqa: BLE001 - older robosuite: let robosuite.make pick its default
-        controller = None
-    kwargs = {"robots": [robot], "has_renderer": False, "has_offscreen_renderer": bool(cameras),
-              "use_camera_obs": bool(cameras), "camera_names": cameras or ["agentview"], "camera_heights": size,
-              "camera_widths": size, "ignore_done": True, "reward_shaping": False, "control_freq": 20}
-    if controller is not None:
-        kwargs["controller_configs"] = controller
-    out = {"env_name": robosuite_env_name(names[0]), "type": 1, "env_version": robosuite.__version__,
-           "env_kwargs": kwargs}
-    if out["env_name"] != names[0]:
-        out["task_variation"] = names[0]
-    return out
-
-
+    suite = env.get("suite") if isinstance(env, Mapping) else None
+    if suite in _ENV_ARGS_BUILDERS:
+        return _ENV_ARGS_BUILDERS[suite](meta, tasks)
+    if suite is not None:
+        raise ValueError(f"the dataset's env is a {suite} env, and no robomimic env_args builder is registered for "
+                         f"{suite}: import torchrl_skills.envs (it registers robosuite's) or pass env_args=...")
+    name = env if isinstance(env, str) else "unknown"
+    return {"env_name": name, "type": 1, "env_kwargs": dict(meta.get("env_kwargs") or {})}
 def _splits(layout: Sequence[tuple[str, int]]):
     start = 0
     for name, dim in layout:

@@ -28,17 +28,28 @@ Examples:
 from __future__ import annotations
 
 import errno
+import logging
 import math
 import os
 import shutil
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
+from torchrl_skills import keys
+from torchrl_skills.data.format import CHUNKS_DIR, METADATA_FILE, STORAGE_DIR, read_metadata, write_json_atomic
+from torchrl_skills.data.format import key_str as _key_str
+
+if TYPE_CHECKING:  # pragma: no cover
+    from tensordict import TensorDict
+
 __all__ = ["leaf_path", "leaf_nbytes", "check_leaves", "check_loaded", "load_checked", "checksum_file", "storage_checksums",
-           "add_checksums",
+           "add_checksums", "open_storage",
            "verify", "check_free_space", "CHECKSUM_ALGORITHM"]
+
+logger = logging.getLogger(__name__)
 
 #: the hash of the per-leaf checksums (metadata ``checksums``)
 CHECKSUM_ALGORITHM = "xxh3_64"
@@ -99,9 +110,6 @@ def check_loaded(td, schema: dict, *, what: str = "dataset", directory=None, epi
     Raises:
         ValueError: the first mismatch, named.
     """
-    from torchrl_skills import keys
-    from torchrl_skills.data.writer import _key_str
-
     where = f"{what} {directory}" if directory is not None else what
     found = {_key_str(k): v for k, v in td.items(include_nested=True, leaves_only=True)}
     missing, extra = sorted(set(schema) - set(found)), sorted(set(found) - set(schema))
@@ -161,6 +169,57 @@ def storage_checksums(directory: str | os.PathLike, schema: dict) -> dict:
     return {key: checksum_file(leaf_path(directory, key)) for key in sorted(schema)}
 
 
+def open_storage(root: str | os.PathLike, *, allow_incomplete: bool = False) -> tuple[dict, TensorDict]:
+    """The metadata and the checked storage of the dataset at ``root`` (what :meth:`DemoDataset.open` serves and
+    :func:`verify` checks): every leaf present and of the schema's size, dtype and shape, the episode table lined up.
+
+    A complete dataset's storage is a zero-copy memmap; an incomplete one's complete episodes (``allow_incomplete``)
+    are gathered from storage and chunks into memory.
+
+    Raises:
+        FileNotFoundError: no dataset at ``root``.
+        ValueError: an incomplete dataset without ``allow_incomplete``, or any mismatch (named).
+    """
+    root = Path(root)
+    meta = read_metadata(root)
+    episodes = meta["episodes"]
+    if not meta.get("complete"):
+        if not allow_incomplete:
+            raise ValueError(
+                f"{root}: dataset is incomplete (its writer was not closed; {len(episodes)} complete episodes "
+                "on disk). Resume writing with DemoWriter(root, resume=True) and close() it, or open it with "
+                "DemoDataset.open(root, allow_incomplete=True) to read the complete episodes"
+            )
+        if not episodes:
+            raise ValueError(f"{root}: incomplete dataset with no complete episode; nothing to open")
+        schema = meta.get("schema") or {}
+        stored = [e for e in episodes if not e.get("chunk")]
+        old = (load_checked(root / STORAGE_DIR, schema, sum(e["length"] for e in stored), episodes=stored)
+               if (root / STORAGE_DIR).is_dir() else None)
+        parts = []
+        offset = 0
+        for e in episodes:
+            if e.get("chunk"):
+                chunk = load_checked(root / CHUNKS_DIR / f"{e['episode']:08d}", schema, e["length"],
+                                     what=f"episode {e['episode']} of", episodes=[e])
+                parts.append(chunk.to_tensordict())
+            else:
+                parts.append(old[offset:offset + e["length"]].to_tensordict())
+                offset += e["length"]
+        logger.warning("%s: opening an incomplete dataset (%d episodes, loaded in memory)", root, len(episodes))
+        return meta, torch.cat(parts, 0)
+    if not (root / STORAGE_DIR).is_dir():
+        raise ValueError(f"{root}: the metadata says complete but {root / STORAGE_DIR} is missing; the dataset is "
+                         "corrupted: restore it from a backup or rebuild it")
+    storage = load_checked(root / STORAGE_DIR, meta.get("schema") or {}, meta["num_steps"], episodes=episodes)
+    if storage.batch_size[0] != meta["num_steps"]:
+        raise ValueError(
+            f"{root}: storage holds {storage.batch_size[0]} steps but metadata lists {meta['num_steps']}; "
+            "the dataset is corrupted"
+        )
+    return meta, storage
+
+
 def _leaf_checksum(root, storage: Path, key: str) -> str:
     """``checksum_file`` of one leaf; a leaf that cannot be read is one line naming it."""
     path = leaf_path(storage, key)
@@ -186,12 +245,8 @@ def verify(root: str | os.PathLike, *, allow_missing_checksums: bool = False) ->
             read (named), or no stored checksums (unless ``allow_missing_checksums``; :func:`add_checksums` adds them).
         FileNotFoundError: no dataset at ``root``.
     """
-    from torchrl_skills.data.dataset import DemoDataset
-    from torchrl_skills.data.writer import STORAGE_DIR
-
     t0 = time.perf_counter()
-    ds = DemoDataset.open(root)  # runs check_leaves / check_loaded
-    meta = ds.metadata
+    meta, _ = open_storage(root)  # runs check_leaves / check_loaded
     schema = meta["schema"]
     storage = Path(root) / STORAGE_DIR
     nbytes = sum(leaf_path(storage, k).stat().st_size for k in schema)
@@ -215,8 +270,8 @@ def verify(root: str | os.PathLike, *, allow_missing_checksums: bool = False) ->
         raise ValueError(f"{root}: the dataset stores no checksums (it was written before they existed), so its "
                          "content cannot be checked. Record the current content as the reference with "
                          f"`torchrl-skills verify --add-checksums {root}` (or add_checksums()), once you trust it")
-    return {"ok": True, "root": str(root), "leaves": len(schema), "bytes": nbytes, "episodes": ds.num_episodes,
-            "steps": ds.num_steps, "checksums": status, "seconds": time.perf_counter() - t0}
+    return {"ok": True, "root": str(root), "leaves": len(schema), "bytes": nbytes, "episodes": len(meta["episodes"]),
+            "steps": meta["num_steps"], "checksums": status, "seconds": time.perf_counter() - t0}
 
 
 def add_checksums(root: str | os.PathLike) -> dict:
@@ -226,11 +281,8 @@ def add_checksums(root: str | os.PathLike) -> dict:
     Returns:
         ``{"root", "leaves", "added": bool}``.
     """
-    from torchrl_skills.data.dataset import DemoDataset
-    from torchrl_skills.data.writer import METADATA_FILE, STORAGE_DIR, write_json_atomic
-
-    ds = DemoDataset.open(root)
-    meta = dict(ds.metadata)
+    meta, _ = open_storage(root)
+    meta = dict(meta)
     if meta.get("checksums"):
         return {"root": str(root), "leaves": len(meta["schema"]), "added": False}
     storage = Path(root) / STORAGE_DIR

@@ -19,7 +19,7 @@ state had saturated, so its action was constant within a skill. These checks loo
 * :func:`state_use_checks` — pass / fail of π^A's use of the state from those figures.
 
 Closed-loop success on the pretraining tasks is measured by
-:func:`~torchrl_skills.utils.training.closed_loop_success` (it builds the envs).
+:func:`~torchrl_skills.training.closed_loop_success` (it builds the envs).
 
 "Pooled std within segments" is ``sqrt(Σ_segments Σ_t (x_t − x̄_segment)² / Σ_segments n_segment)`` over every
 maximal run of one q skill in every episode, averaged over the dims.

@@ -195,7 +195,7 @@ def compressed_features(model, ds, *, with_z: bool = False, batch_size: int = 8)
     ``with_z=True`` (``[c; z]``, the input of π^A's head) measures.
 
     Args:
-        model: a :class:`~torchrl_skills.modules.skill_model.SkillModel` with the Markov subpolicy.
+        model: a :class:`~torchrl_skills.modules.skills.model.SkillModel` with the Markov subpolicy.
         ds: the :class:`~torchrl_skills.data.DemoDataset`.
 
     Keyword Args:

@@ -390,7 +390,7 @@ class ObservationEncoder(TensorDictModuleBase):
                     f"ObservationEncoder: {k.object_state!r} has {obj.shape[-1]} dims, the model was built for "
                     f"{self.object_state_dim}. Pad the env's object state as the training demos were "
                     f"(env.append_transform(PadObservation({k.object_state!r}, {self.object_state_dim})), from "
-                    "torchrl_skills.utils.training), or build the model with the env's object_state_dim")
+                    "torchrl_skills.envs.transforms), or build the model with the env's object_state_dim")
             obj = obj.to(parts[0].dtype if parts else torch.get_default_dtype())
             parts.append(self.object_state_norm(obj) if self.object_state_norm is not None else obj)
         if task is not None:

@@ -12,7 +12,7 @@ from torch import nn
 
 log = logging.getLogger(__name__)
 
-from torchrl_skills.studies.pretraining import encode_frames
+from torchrl_skills.studies.frames import encode_frames
 
 __all__ = ["train_bc_policy", "StandardizedHead", "UnbatchedImages", "make_eval_policy", "evaluate_policy"]
 

@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_skills.studies.frames import encode_frames, load_steps  # noqa: F401 (re-exported)
 from torchrl_skills.utils.run import progress
 
 log = logging.getLogger(__name__)
@@ -26,32 +27,6 @@ OBJECTIVES = ("vae", "fp", "fp_action", "tcn")
 REFERENCES = ("state", "random_cnn", "scratch_cnn")
 #: Adaptation modes of pretrained encoders (Paper B §3, §5.2).
 MODES = ("frozen", "lpft", "finetune")
-
-
-def load_steps(dataset, entries: Sequence) -> TensorDictBase:
-    """The steps of a demo dataset (or subset) as an in-memory TensorDict holding only ``entries``.
-
-    Raises:
-        KeyError: an entry the dataset does not store (the stored keys are listed).
-    """
-    td = dataset.td
-    stored = set(td.keys(True, True))
-    missing = [e for e in entries if e not in stored]
-    if missing:
-        raise KeyError(f"{dataset.root}: no entries {missing} in the dataset (stored: {sorted(map(str, stored))})")
-    return td.select(*entries).to_tensordict()
-
-
-@torch.no_grad()
-def encode_frames(encoder: nn.Module, images: torch.Tensor, *, batch_size: int = 256) -> torch.Tensor:
-    """The encoder's latents of ``images`` ``[N, C, H, W]`` (eval mode, in chunks), float32 ``[N, D]``."""
-    modes = [(m, m.training) for m in encoder.modules()]
-    encoder.eval()
-    try:
-        return torch.cat([encoder(images[i:i + batch_size]) for i in range(0, images.shape[0], batch_size)], 0)
-    finally:
-        for m, training in modes:  # restore each module's own mode (batch norms may be pinned to eval)
-            m.training = training
 
 
 def make_pretraining_loss(objective: str, encoder: nn.Module, *, image_size: int, widths: Sequence[int],
@@ -170,7 +145,7 @@ def pretrain_encoder(
     from torchrl_skills.utils import distributed
     from torchrl_skills.utils.checkpoint import check_device, load_checkpoint, save_checkpoint, set_rng_state
     from torchrl_skills.utils.run import seed_everything
-    from torchrl_skills.utils.training import sum_losses
+    from torchrl_skills.training import sum_losses
 
     if steps < 1:
         raise ValueError(f"pretraining steps must be >= 1, got {steps}")

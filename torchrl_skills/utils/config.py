@@ -252,7 +252,7 @@ def field_docs(cls: type) -> dict[str, str]:
         >>> from torchrl_skills.recipes.study_shift import EvalConfig   # ``#:`` comments
         >>> field_docs(EvalConfig)["episodes"]
         'rollouts per kept seed (Paper B: 50)'
-        >>> from torchrl_skills.modules.skill_config import SkillModelConfig   # attribute docstrings
+        >>> from torchrl_skills.modules.skills.config import SkillModelConfig   # attribute docstrings
         >>> field_docs(SkillModelConfig)["num_skills"]
         'K, number of discrete skills (paper/DEPS: 10).'
     """
