@@ -70,10 +70,11 @@ def test_top_level_help_lists_jobs(capsys):
     assert "study-shift" in out and "--help lists a job's fields" in out
 
 
-def test_summary_json_is_valid_with_nan(capsys, monkeypatch):
+def test_summary_json_is_valid_with_nan(capsys, monkeypatch, tmp_path):
     import json
     import math
 
+    monkeypatch.chdir(tmp_path)  # the CLI's log file goes under the preset's run_dir
     module = cli.load_job("env-tour")
     monkeypatch.setattr(module, "main", lambda cfg: {"loss": math.nan, "nested": [1.0, math.inf], "ok": 2})
     assert cli.main(["env-tour", "--preset", "smoke"]) == 0

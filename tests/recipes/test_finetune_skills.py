@@ -22,6 +22,6 @@ def test_finetune_errors(tmp_path):
     with pytest.raises(ValueError, match="data.tasks"):
         F.FinetuneSkillsConfig(data=F.DataConfig(tasks=[]))
     fc = F.smoke()
-    fc.pretrained = str(tmp_path / "nothing")
+    fc.pretrained, fc.log.run_dir = str(tmp_path / "nothing"), str(tmp_path / "ft")
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         F.main(fc)
