@@ -33,8 +33,10 @@ def test_libero_smoke_pipeline_runs_the_table1_protocol_in_the_real_env(tmp_path
                    "eval.max_steps=3"])
     captured = capsys.readouterr()
     assert rc == 0, captured.err[-3000:]
-    out = json.loads(captured.out)
     run = tmp_path / cfg.run_dir
+    # the pipeline's summary is long: the terminal gets the table, summary.json the whole summary
+    assert "Mean [95% CI]" in captured.out
+    out = json.loads((run / "summary.json").read_text())
     table = ResultsTable.from_csv(run / "results.csv")
     held = cfg.collect.heldout_tasks[0].rsplit("/", 1)[-1]  # the task's name in the imported dataset
     assert table.methods() == ["skills", "prise"]
