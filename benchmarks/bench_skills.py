@@ -43,14 +43,17 @@ from torchrl_skills.modules.skills import SkillModelConfig, make_skill_model
 from torchrl_skills.objectives.parameterized_skills import ParameterizedSkillLoss
 from torchrl_skills.testing.nets import tiny_skill_batch
 
+# DEPS's architecture (the reference step has its Markov compressed subpolicy and a 2-d z), not the library's
+# default (an LSTM π^A, Z = 4): the timings compare like with like
+_DEPS = dict(subpolicy="markov", param_dim=2)
 SIZES = {
-    "cpu": dict(
+    "cpu": dict(**_DEPS,
         image_keys=(keys.IMAGE,), camera="conv", camera_dim=64, num_tasks=10, q_hidden=128, q_layers=2,
         q_head_hidden=(128,), prior_hidden=128, prior_layers=2, prior_head_hidden=(128,), lstm_hidden=128,
         subpolicy_mlp=(128,), compression_hidden=(128, 128), n_components=5,
     ),
-    "paper": dict(num_tasks=90),
-    "tiny": dict(  # for the script's test only
+    "paper": dict(**_DEPS, num_tasks=90),
+    "tiny": dict(**_DEPS,  # for the script's test only
         image_keys=(keys.IMAGE,), camera="conv", camera_dim=8, num_tasks=3, q_hidden=8, q_layers=1,
         q_head_hidden=(8,), prior_hidden=8, prior_layers=1, prior_head_hidden=(8,), compression_hidden=(8,),
         subpolicy_mlp=(8,), markov_w_hidden=8, task_embed_dim=4,

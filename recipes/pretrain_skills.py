@@ -89,9 +89,9 @@ def _smoke_model(num_tasks: int = 4):
 
 
 def _cpu_model(num_tasks: int = 4, object_state_dim: int = 23):
-    """The cpu presets' skill model (K = 6, Z = 2, widths 64, state features; shared with skills-pipeline)."""
+    """The cpu presets' skill model (K = 6, Z = 8, LSTM π^A, widths 64, state features; shared with skills-pipeline)."""
     return _model_config(
-        num_skills=6, param_dim=2, image_keys=(), state_dim=9, object_state_dim=object_state_dim, num_tasks=num_tasks,
+        num_skills=6, param_dim=8, subpolicy="lstm", image_keys=(), state_dim=9, object_state_dim=object_state_dim, num_tasks=num_tasks,
         task_embed_dim=8, q_hidden=64, q_layers=1, q_head_hidden=(64,), prior_hidden=64, prior_layers=1,
         prior_head_hidden=(64,), lstm_hidden=64, markov_w_hidden=32, compression_hidden=(64, 64), subpolicy_mlp=(64,),
         n_components=1, action_min_scale=0.05,
@@ -149,9 +149,10 @@ def cpu() -> PretrainSkillsConfig:
 
 
 def paper() -> PretrainSkillsConfig:
-    """Paper A's sizes (GPU): two 128-px cameras with ResNet-18, 1024-wide nets, K = 10, Z = 2, 20 epochs, batch 3."""
+    """Paper A's sizes (GPU): two 128-px cameras with ResNet-18, 1024-wide nets, K = 10, Z = 2 (the paper's; the
+    library's default is 4), the LSTM π^A of the paper's text, 20 epochs, batch 3."""
     return PretrainSkillsConfig(
-        data=DataConfig(root="runs/skills/demos", batch_size=3), model=_model_config(),
+        data=DataConfig(root="runs/skills/demos", batch_size=3), model=_model_config(param_dim=2),
         optim=paper_optim(),
         log=LogConfig(run_dir="runs/skills/pretrain"),
     )
@@ -184,10 +185,11 @@ def libero90_data(root: str = "runs/libero90/demos", batch_size: int = 3) -> Dat
 def libero90() -> PretrainSkillsConfig:
     """Paper A on LIBERO-90 (GPU): its 80 pretraining tasks (all but Appendix B's 10), demos 0-44 of each (45-49:
     the validation loss after every epoch), two 128²
-    cameras with ResNet-18, 1024-wide nets, K = 10, Z = 2, 20 epochs of batch 3 at lr 3e-4, a checkpoint every 5.
-    data.root is a dataset imported from the LIBERO-90 HDF5 files with import_libero (docs/libero.md)."""
+    cameras with ResNet-18, 1024-wide nets, K = 10, Z = 2 (the paper's), the LSTM π^A of the paper's text, 20 epochs
+    of batch 3 at lr 3e-4, a checkpoint every 5. data.root is a dataset imported from the LIBERO-90 HDF5 files with
+    import_libero (docs/libero.md)."""
     return PretrainSkillsConfig(
-        data=libero90_data(), model=_model_config(num_tasks=LIBERO_90_TASKS), optim=paper_optim(),
+        data=libero90_data(), model=_model_config(num_tasks=LIBERO_90_TASKS, param_dim=2), optim=paper_optim(),
         log=LogConfig(run_dir="runs/libero90/pretrain-skills"),
     )
 

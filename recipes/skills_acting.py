@@ -168,7 +168,11 @@ class SkillsActingConfig:
 
 
 def _cpu_base(num_tasks: int) -> Variant:
-    return Variant(model=_cpu_model(num_tasks=num_tasks, object_state_dim=23),
+    """The ablation's base: the cpu model with DEPS's Markov π^A and Z = 2 (the library's default before the
+    ablation chose the LSTM π^A and Z = 8), so that each variant names what it changes."""
+    model = _cpu_model(num_tasks=num_tasks, object_state_dim=23)
+    model.subpolicy, model.param_dim = "markov", 2
+    return Variant(model=model,
                    pretrain=OptimConfig(epochs=150, lr=2e-3, checkpoint_every=50, grad_clip=1.0, num_threads=1))
 
 

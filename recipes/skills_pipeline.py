@@ -39,9 +39,10 @@ from pathlib import Path
 from torchrl_skills import keys
 from torchrl_skills.modules.bc import BCModelConfig
 from torchrl_skills.recipes import finetune_prise, finetune_skills, pretrain_prise, pretrain_skills, train_bc
+from torchrl_skills.recipes._jobs import run_jobs
 from torchrl_skills.recipes.pretrain_skills import SkillLossConfig, _cpu_model, _model_config, _smoke_model, paper_optim
 from torchrl_skills.utils import save_config
-from torchrl_skills.training import ActingConfig, DataConfig, EvalConfig, LogConfig, OptimConfig, epoch_lines
+from torchrl_skills.training import ActingConfig, DataConfig, EvalConfig, LogConfig, OptimConfig
 from torchrl_skills.evaluation.report import (
     compare_to_reference, format_acting, format_comparison, format_table1, paired_tests, results_markdown,
     table_summaries,
@@ -185,6 +186,16 @@ class SkillsPipelineConfig:
     """The next N demos of each task after the training ones (train_demos, collect.heldout_demos) are validation
     demos: pretraining and finetuning log their loss after every epoch (val/*), and the segmentation figure and
     scores use them (LIBERO: 5, demos 45-49; 0 = none)."""
+    prise_pretrain_epochs: list[int] = field(default_factory=list)
+    """PRISE's pretraining sizes, matched by position to pretrain_epochs (e.g. the same fractions of a shorter
+    pretraining); its rows are labelled with its own epochs. Empty = pretrain_epochs."""
+    finetune_demos: list[int] = field(default_factory=list)
+    """The demo-count curve: finetune every method also on the first N demos of each held-out task, for each N
+    here (e.g. [1, 3, 5, 10]); rows ``<method>@<N>demos``, paired tests at each N and ``demo_curve.png``. N equal
+    to collect.heldout_demos is the main table's cell (reused). Empty = no curve."""
+    workers: int = 1
+    """Processes that run the pretraining runs and the finetuning cells side by side (each single-threaded; 2 on a
+    2-core machine). Results do not depend on it: each run seeds itself and writes only its own directory."""
     report_only: bool = False
     """Train and evaluate nothing: write the table from the cells that have finished (a progress report of a long
     run, e.g. while other processes run the missing cells); the missing cells are listed."""
@@ -201,7 +212,9 @@ class SkillsPipelineConfig:
         self.seeds = [int(s) for s in self.seeds]
         self.methods = list(self.methods)
         self.pretrain_epochs = [int(e) for e in self.pretrain_epochs]
+        self.prise_pretrain_epochs = [int(e) for e in self.prise_pretrain_epochs]
         self.compare = list(self.compare)
+        self.finetune_demos = sorted({int(n) for n in self.finetune_demos})
         if not self.seeds:
             raise ValueError("seeds is empty")
         bad = sorted(set(self.methods) - set(METHODS))
@@ -209,9 +222,14 @@ class SkillsPipelineConfig:
             raise ValueError(f"unknown methods {bad}; valid: {', '.join(METHODS)}")
         if len(self.compare) != 2 or not set(self.compare) <= set(METHODS):
             raise ValueError(f"compare must name two of {METHODS}, got {self.compare}")
-        optims = [("pretrain", self.pretrain)] + ([("prise_pretrain", self.prise_pretrain)] if "prise" in self.methods else [])
-        for e in self.pretrain_epochs:
-            for name, o in optims:
+        if self.prise_pretrain_epochs and len(self.prise_pretrain_epochs) != len(self.pretrain_epochs):
+            raise ValueError(f"prise_pretrain_epochs {self.prise_pretrain_epochs} must match pretrain_epochs "
+                             f"{self.pretrain_epochs} one for one")
+        checks = [("pretrain", self.pretrain, self.pretrain_epochs)]
+        if "prise" in self.methods:
+            checks.append(("prise_pretrain", self.prise_pretrain, self.prise_pretrain_epochs or self.pretrain_epochs))
+        for name, o, epochs in checks:
+            for e in epochs:
                 if e < 1 or e > o.epochs or (e % o.checkpoint_every and e != o.epochs):
                     raise ValueError(
                         f"pretrain_epochs: {e} is not a {name} checkpoint (epochs {o.epochs}, "
@@ -226,6 +244,12 @@ class SkillsPipelineConfig:
                 f"val_demos={self.val_demos} needs train_demos > 0 and collect.heldout_demos > 0 (got "
                 f"{self.train_demos}, {self.collect.heldout_demos}): the validation demos are the ones after the "
                 "training demos of each task (LIBERO: train_demos=45 collect.heldout_demos=45 val_demos=5)")
+        if self.finetune_demos and (self.finetune_demos[0] < 1 or (self.collect.heldout_demos
+                                                                   and self.finetune_demos[-1] > self.collect.heldout_demos)):
+            raise ValueError(f"finetune_demos must be in [1, collect.heldout_demos={self.collect.heldout_demos}] (the "
+                             f"validation demos come after them), got {self.finetune_demos}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.compare_to and not Path(self.compare_to).is_file():
             raise FileNotFoundError(f"compare_to={self.compare_to!r}: no such results.csv; give the results.csv of the "
                                     "reference run (e.g. runs/skills-pipeline/results.csv of another machine)")
@@ -258,43 +282,55 @@ def smoke() -> SkillsPipelineConfig:
 
 
 def cpu() -> SkillsPipelineConfig:
-    """About 25 min on a 2-core CPU: state features (proprio + slot object state + task id), the suite's 8
-    pretraining tasks (10 demos each) and 2 held-out variations (LiftHigh, PickPlaceCanToBreadBin; 10 demos each).
-    Pretrain each method once (40 epochs), finetune on each held-out task with 3 seeds (50 epochs of batch 2),
-    20 rollouts after the last epoch. GMM std floor 0.05 (see BCModelConfig.min_scale)."""
+    """About 30 min on a 2-core CPU (two worker processes): state features (proprio + slot object state + task
+    id), the suite's 8 pretraining tasks (30 training + 2 validation demos each) and 2 held-out variations
+    (LiftHigh, PickPlaceCanToBreadBin; 10 finetuning + 2 validation demos each). Pretrain each method once (skills
+    and BC 200 epochs, PRISE 40), then the acting diagnostics (20 rollouts on Lift and on PickPlaceCan), then
+    finetune on each held-out task with 3 seeds (50 epochs of batch 2), 20 rollouts after the last epoch.
+    GMM std floor 0.05 (see BCModelConfig.min_scale). The pretraining sizes were chosen on the pretraining tasks'
+    closed-loop success (docs/results-skills.md, "Acting in distribution")."""
     train = _suite("train")
     held = ["robosuite/LiftHigh", "robosuite/PickPlaceCanToBreadBin"]
     skill, bc = _cpu_sizes(num_tasks=len(train) + len(held))
     return SkillsPipelineConfig(
         run_dir="runs/skills-pipeline",
-        collect=CollectConfig(train_tasks=train, heldout_tasks=held, demos_per_task=10, horizon=400),
+        collect=CollectConfig(train_tasks=train, heldout_tasks=held, demos_per_task=32, heldout_demos=10, horizon=400),
         skill_model=skill, bc_model=bc, prise_model=pretrain_prise._cpu_model(len(train) + len(held), 23),
         prise_loss=_prise_loss_config(decoder_weight=1.0),
         prise_bpe=_prise_bpe_config(vocab_size=200, min_frequency=5, max_token_length=20),
         prise_pretrain=OptimConfig(epochs=40, lr=1e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
         prise_finetune=OptimConfig(epochs=50, lr=1e-3, checkpoint_every=25, grad_clip=1.0, num_threads=1),
-        pretrain=OptimConfig(epochs=40, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1),
+        pretrain=OptimConfig(epochs=200, lr=2e-3, checkpoint_every=50, grad_clip=1.0, num_threads=1),
         finetune=OptimConfig(epochs=50, lr=3e-3, checkpoint_every=25, grad_clip=1.0, num_threads=1),
         pretrain_batch_size=4, finetune_batch_size=2, seeds=[95, 96, 97], pretrain_per_seed=False,
+        train_demos=30, val_demos=2, workers=2,
         eval=EvalConfig(num_rollouts=20, max_steps=400, cameras=[], object_state_dim=0, every=50),
         acting=ActingConfig(tasks=["robosuite/Lift", "robosuite/PickPlaceCan"], num_rollouts=20),
     )
 
 
+def cpu_demos() -> SkillsPipelineConfig:
+    """The cpu preset plus its demo-count curve: every method also finetuned on 1, 3 and 5 demos of each held-out
+    task (10 is the cpu preset's own cell). Same run directory as ``--preset cpu``, whose pretraining and cells it
+    reuses: run it after the cpu preset (about 40 more minutes)."""
+    cfg = cpu()
+    cfg.finetune_demos = [1, 3, 5, 10]
+    return cfg
+
+
 def table1() -> SkillsPipelineConfig:
     """Paper A's Table-1 protocol at CPU scale (budget <= 150 min on 2 cores): the 12-task suite (8 pretraining
-    tasks x 16 demos, 4 held-out variations x 10 demos), 3 seeds each pretrained separately, two pretraining sizes
-    (PT = 20 and 40 epochs), finetuning per held-out task, 20 rollouts after finetuning epochs 40 and 80."""
+    tasks x 30 + 2 demos, 4 held-out variations x 10 + 2 demos), 3 seeds each pretrained separately, two
+    pretraining sizes (PT = 50 and 200 epochs for skills and BC; PRISE, which pretrains 40 epochs, at the same
+    fractions: 10 and 40), finetuning per held-out task, 20 rollouts after finetuning epochs 40 and 80."""
     cfg = cpu()
     cfg.run_dir = "runs/skills-table1"
     cfg.collect.heldout_tasks = _suite("test")
-    cfg.collect.demos_per_task = 16
-    cfg.collect.heldout_demos = 10
     n = len(cfg.collect.train_tasks) + len(cfg.collect.heldout_tasks)
     cfg.skill_model, cfg.bc_model = _cpu_sizes(num_tasks=n)
     cfg.prise_model = pretrain_prise._cpu_model(n, 23)
     cfg.pretrain_per_seed = True
-    cfg.pretrain_epochs = [20, 40]
+    cfg.pretrain_epochs, cfg.prise_pretrain_epochs = [50, 200], [10, 40]
     cfg.finetune = OptimConfig(epochs=80, lr=3e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1)
     cfg.prise_finetune = OptimConfig(epochs=80, lr=1e-3, checkpoint_every=40, grad_clip=1.0, num_threads=1)
     cfg.eval.every = 40
@@ -306,6 +342,10 @@ def cpu_pixels() -> SkillsPipelineConfig:
     proprio and task id (no object state): what pixels cost and score at CPU scale."""
     cfg = cpu()
     cfg.run_dir = "runs/skills-pipeline-pixels"
+    # the sizes of the cpu preset before the acting study (rendering 64-px frames of 320 demos would take ~30 min)
+    cfg.collect.demos_per_task, cfg.collect.heldout_demos, cfg.train_demos, cfg.val_demos = 10, 0, 0, 0
+    cfg.pretrain = OptimConfig(epochs=40, lr=2e-3, checkpoint_every=10, grad_clip=1.0, num_threads=1)
+    cfg.workers = 1
     cfg.collect.cameras = ["agentview", "robot0_eye_in_hand"]
     cfg.collect.image_size = 64
     cfg.skill_model = _model_config(**{**dataclasses.asdict(cfg.skill_model), "image_keys": (keys.IMAGE, keys.WRIST_IMAGE),
@@ -325,7 +365,7 @@ def paper() -> SkillsPipelineConfig:
     return SkillsPipelineConfig(
         collect=CollectConfig(demos_per_task=50, horizon=600,
                               cameras=["agentview", "robot0_eye_in_hand"], image_size=128, variation="diverse"),
-        skill_model=_model_config(num_tasks=n, object_state_dim=0), bc_model=BCModelConfig(num_tasks=n),
+        skill_model=_model_config(num_tasks=n, object_state_dim=0, param_dim=2), bc_model=BCModelConfig(num_tasks=n),
         prise_model=_prise_model_config(num_tasks=n), prise_pretrain=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
         prise_finetune=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
         pretrain=paper_optim(), pretrain_epochs=[5, 20], finetune=paper_optim(),
@@ -356,7 +396,7 @@ def libero90() -> SkillsPipelineConfig:
         collect=CollectConfig(train_tasks=_libero_tasks(train), heldout_tasks=_libero_tasks(held), demos_per_task=50,
                               heldout_demos=LIBERO_TRAIN_DEMOS, horizon=600,
                               cameras=["agentview", "robot0_eye_in_hand"], image_size=128),
-        skill_model=_model_config(num_tasks=LIBERO_90_TASKS), bc_model=BCModelConfig(num_tasks=LIBERO_90_TASKS),
+        skill_model=_model_config(num_tasks=LIBERO_90_TASKS, param_dim=2), bc_model=BCModelConfig(num_tasks=LIBERO_90_TASKS),
         prise_model=_prise_model_config(num_tasks=LIBERO_90_TASKS),
         prise_pretrain=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
         prise_finetune=OptimConfig(epochs=20, lr=1e-4, checkpoint_every=5, device="cuda"),
@@ -397,7 +437,7 @@ def libero_smoke() -> SkillsPipelineConfig:
     )
 
 
-PRESETS = {"smoke": smoke, "cpu": cpu, "table1": table1, "cpu-pixels": cpu_pixels, "paper": paper,
+PRESETS = {"smoke": smoke, "cpu": cpu, "cpu-demos": cpu_demos, "table1": table1, "cpu-pixels": cpu_pixels, "paper": paper,
            "libero90": libero90, "libero-smoke": libero_smoke}
 
 
@@ -525,6 +565,14 @@ def _optim(o: OptimConfig, seed: int) -> OptimConfig:
     return o
 
 
+def _method_pt(cfg: SkillsPipelineConfig, method: str, pt: int, pts: list[int]) -> int:
+    """The pretraining epoch ``method`` finetunes from at pretraining size ``pt`` (PRISE's own, with
+    prise_pretrain_epochs)."""
+    if method == "prise" and cfg.prise_pretrain_epochs:
+        return cfg.prise_pretrain_epochs[pts.index(pt)]
+    return pt
+
+
 def _label(method: str, pt: int, pts: list[int]) -> str:
     return method if method == "bc_untrained" or len(pts) <= 1 else f"{method}@PT{pt}"
 
@@ -573,31 +621,33 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     # --- pretraining
     log.info("skills-pipeline stage 2/4: pretraining %s on %d tasks, seeds %s",
              [m for m in cfg.methods if m != "bc_untrained"], len(cfg.collect.train_tasks), pre_seeds)
-    pre = {"skills": {}, "bc": {}}
     t0 = time.time()
+    jobs, job_names = [], []
     for seed in ([] if cfg.report_only else pre_seeds):
         if "skills" in cfg.methods:
-            pc = pretrain_skills.PretrainSkillsConfig(
+            jobs.append(("pretrain-skills", pretrain_skills.PretrainSkillsConfig(
                 data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size, cfg.train_demos), model=copy.deepcopy(cfg.skill_model),
                 loss=copy.deepcopy(cfg.skill_loss), optim=_optim(cfg.pretrain, seed),
                 log=LogConfig(run_dir=str(run / "pretrain-skills" / f"seed{seed}"), backend=cfg.log_backend),
                 segmentation_demos=0,
-            )
-            pre["skills"][seed] = pretrain_skills.main(pc)
+            )))
+            job_names.append(f"pretrain-skills seed {seed}")
         if "bc" in cfg.methods:
-            bc = train_bc.TrainBCConfig(
+            jobs.append(("train-bc", train_bc.TrainBCConfig(
                 stage="pretrain", data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size, cfg.train_demos),
                 model=copy.deepcopy(cfg.bc_model), optim=_optim(cfg.pretrain, seed),
                 log=LogConfig(run_dir=str(run / "pretrain-bc" / f"seed{seed}"), backend=cfg.log_backend),
-            )
-            pre["bc"][seed] = train_bc.main(bc)
+            )))
+            job_names.append(f"pretrain-bc seed {seed}")
         if "prise" in cfg.methods:
-            pp = pretrain_prise.PretrainPriseConfig(
+            jobs.append(("pretrain-prise", pretrain_prise.PretrainPriseConfig(
                 data=data(cfg.collect.train_tasks, cfg.pretrain_batch_size, cfg.train_demos), model=copy.deepcopy(cfg.prise_model),
                 loss=copy.deepcopy(cfg.prise_loss), bpe=copy.deepcopy(cfg.prise_bpe), optim=_optim(cfg.prise_pretrain, seed),
                 log=LogConfig(run_dir=str(run / "pretrain-prise" / f"seed{seed}"), backend=cfg.log_backend),
-            )
-            pre.setdefault("prise", {})[seed] = pretrain_prise.main(pp)
+            )))
+            job_names.append(f"pretrain-prise seed {seed}")
+    for i, _, seconds in run_jobs(jobs, cfg.workers, names=job_names):
+        log.info("skills-pipeline: %s done (%.0f s)", job_names[i], seconds)
     timings["pretrain_s"] = round(time.time() - t0, 1)
     spent.add("pretrain_s", timings["pretrain_s"])
 
@@ -611,16 +661,20 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     table = ResultsTable()
     finetune_out: dict = {}
     t0 = time.time()
-    cells = [(seed, task, m, pt) for seed in cfg.seeds for task in held for m in cfg.methods
+    main_n = cfg.collect.heldout_demos
+    counts = [main_n] + [n for n in cfg.finetune_demos if n != main_n]
+    cells = [(seed, task, m, pt, n) for n in counts for seed in cfg.seeds for task in held for m in cfg.methods
              for pt in (pts if m != "bc_untrained" else [0])]
     log.info("skills-pipeline stage 3/4: %d finetuning cells (%d seeds x %d tasks), %d rollouts per evaluation",
              len(cells), len(cfg.seeds), len(held), cfg.eval.num_rollouts)
-    missing = []
-    for i, (seed, task, method, pt) in enumerate(cells):
+    missing, jobs, keys_ = [], [], []
+    for seed, task, method, pt, n in cells:
+        pt = _method_pt(cfg, method, pt, pts)
         pseed = seed if cfg.pretrain_per_seed else pre_seeds[0]
         ev = _eval_cfg(cfg, task, _dataset_name(task, names), ds_all)
-        label = _label(method, pt, pts)
-        cell_dir = run / "finetune" / method / _short(task) / (f"pt{pt}" if method != "bc_untrained" else "") / f"seed{seed}"
+        label = _label(method, pt, pts) + ("" if n == main_n else f"@{n}demos")
+        top = "finetune" if n == main_n else f"finetune-n{n}"
+        cell_dir = run / top / method / _short(task) / (f"pt{pt}" if method != "bc_untrained" else "") / f"seed{seed}"
         if cfg.report_only:
             if (cell_dir / "results.csv").exists():
                 table.extend(ResultsTable.from_csv(cell_dir / "results.csv"))
@@ -628,38 +682,37 @@ def main(cfg: SkillsPipelineConfig) -> dict:
                 missing.append(f"{label}/{_short(task)}/seed{seed}")
             continue
         logcfg = LogConfig(run_dir=str(cell_dir), backend=cfg.log_backend)
-        t_cell = time.time()
-        ft_data = data([task], cfg.finetune_batch_size, cfg.collect.heldout_demos)
+        ft_data = data([task], cfg.finetune_batch_size, n)
         if method == "skills":
-            fc = finetune_skills.FinetuneSkillsConfig(
+            jobs.append(("finetune-skills", finetune_skills.FinetuneSkillsConfig(
                 pretrained=str(run / "pretrain-skills" / f"seed{pseed}"), pretrained_epoch=pt, data=ft_data,
                 loss=copy.deepcopy(cfg.finetune_loss), optim=_optim(cfg.finetune, seed), eval=ev, log=logcfg,
                 method=label,
-            )
-            with epoch_lines(False):  # one line per cell (below); the epochs go to the log file
-                out = finetune_skills.main(fc)
+            )))
         elif method == "prise":
-            fp = finetune_prise.FinetunePriseConfig(
+            jobs.append(("finetune-prise", finetune_prise.FinetunePriseConfig(
                 pretrained=str(run / "pretrain-prise" / f"seed{pseed}"), pretrained_epoch=pt, data=ft_data,
                 optim=_optim(cfg.prise_finetune, seed), eval=ev, log=logcfg, method=label,
-            )
-            with epoch_lines(False):  # one line per cell (below); the epochs go to the log file
-                out = finetune_prise.main(fp)
+            )))
         else:
-            tc = train_bc.TrainBCConfig(
+            jobs.append(("train-bc", train_bc.TrainBCConfig(
                 stage="finetune", init_from=str(run / "pretrain-bc" / f"seed{pseed}") if method == "bc" else "",
                 init_epoch=pt if method == "bc" else 0, data=ft_data, model=copy.deepcopy(cfg.bc_model),
                 optim=_optim(cfg.finetune, seed), eval=ev, method=label, log=logcfg,
-            )
-            with epoch_lines(False):  # one line per cell (below); the epochs go to the log file
-                out = train_bc.main(tc)
-        finetune_out[(seed, task, method, pt)] = out
-        spent.add("finetune_eval_s", time.time() - t_cell)
+            )))
+        keys_.append((seed, task, method, pt, label, n))
+    # one line per cell (below); the epochs go to the log file
+    for j, out, seconds in run_jobs(jobs, cfg.workers, epoch_lines=False,
+                                    names=[f"cell {k[4]}/{_short(k[1])}/seed{k[0]}" for k in keys_]):
+        seed, task, method, pt, label, n = keys_[j]
+        if n == main_n:
+            finetune_out[(seed, task, method, pt)] = out
+        spent.add("finetune_eval_s", seconds)
         cell = ResultsTable.from_csv(out["results_csv"])
         table.extend(cell)
         last = max(cell.records, key=lambda r: r.epoch) if len(cell) else None
         if last is not None:
-            log.info("  cell %d/%d  %-18s %-32s seed %d: success %.2f (%d rollouts) after epoch %d", i + 1, len(cells),
+            log.info("  cell %d/%d  %-18s %-32s seed %d: success %.2f (%d rollouts) after epoch %d", j + 1, len(jobs),
                      label, _short(task), seed, last.success, last.num_rollouts, last.epoch)
     timings["finetune_eval_s"] = round(time.time() - t0, 1)
     table.to_csv(run / "results.csv")
@@ -667,15 +720,22 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     # --- statistics, figures and table
     log.info("skills-pipeline stage 4/4: statistics, figures, results.md")
     summary = table_summaries(table, cfg.bootstrap)
-    paired = paired_tests(table, [(_label(cfg.compare[0], pt, pts), _label(cfg.compare[1], pt, pts)) for pt in pts])
+    pairs = [(_label(cfg.compare[0], pt, pts), _label(cfg.compare[1], pt, pts)) for pt in pts]
+    paired = paired_tests(table, pairs + [(f"{a}@{n}demos", f"{b}@{n}demos") for n in counts[1:] for a, b in pairs])
     comparison = {}
     if cfg.compare_to and len(table):
         comparison = compare_to_reference(table, ResultsTable.from_csv(cfg.compare_to), n_boot=cfg.bootstrap)
         comparison["text"] = format_comparison(comparison)
         comparison["reference"] = cfg.compare_to
         log.info("skills-pipeline: against %s\n%s", cfg.compare_to, comparison["text"])
+    demo_curve = _demo_curve(summary, cfg, pts, counts) if len(counts) > 1 else {}
     if len(table):
-        plot_success_curve(table, run / "success_curve.png", title="Held-out tasks: success vs finetuning epoch")
+        main_rows = ResultsTable([r for r in table.records if "demos" not in r.method.rsplit("@", 1)[-1]])
+        plot_success_curve(main_rows, run / "success_curve.png", title="Held-out tasks: success vs finetuning epoch")
+        if demo_curve:
+            from torchrl_skills.evaluation.plots import plot_demo_curve
+
+            plot_demo_curve(demo_curve, run / "demo_curve.png")
     if missing:
         log.info("skills-pipeline: %d of %d cells have not finished: %s", len(missing), len(cells), ", ".join(missing))
     seg = {}
@@ -687,7 +747,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
     text = results_markdown(table, summary, paired, train_tasks=cfg.collect.train_tasks,
                             heldout_tasks=cfg.collect.heldout_tasks, seeds=cfg.seeds, num_rollouts=cfg.eval.num_rollouts,
                             seg=seg, acting=acting, collected=collected, timings=timings, spent=spent.totals(),
-                            comparison=comparison, missing=missing, num_cells=len(cells))
+                            comparison=comparison, missing=missing, num_cells=len(cells), demo_curve=demo_curve)
     tmp = run / "results.md.tmp"
     tmp.write_text(text)
     os.replace(tmp, run / "results.md")
@@ -706,7 +766,9 @@ def main(cfg: SkillsPipelineConfig) -> dict:
         "timings": timings,
         "missing_cells": missing,
         "demos": collected,
-        "outputs": {name: str(run / name) for name in ("results.csv", "results.md", "success_curve.png", "segmentation.png")},
+        "demo_curve": demo_curve,
+        "outputs": {name: str(run / name) for name in ("results.csv", "results.md", "success_curve.png", "segmentation.png",
+                                                        "demo_curve.png") if name != "demo_curve.png" or demo_curve},
     }
 
 
@@ -767,6 +829,24 @@ def _acting(cfg: SkillsPipelineConfig, run: Path, pre_seeds: list[int], data, na
         out["closed_loop"] = pooled
         b = pooled["bc"]["pooled"]["success"]
         out["ratio"] = pooled["skills"]["pooled"]["success"] / b if b else math.nan
+    return out
+
+
+def _demo_curve(summary: dict, cfg: SkillsPipelineConfig, pts: list[int], counts: list[int]) -> dict:
+    """``{method: {N demos: (mean success, low, high)}}`` of the rows that exist (the 95 % interval as the table
+    shows it: bootstrap, or pooled Wilson for an all-equal row)."""
+    out: dict = {}
+    for m in cfg.methods:
+        for pt in (pts if m != "bc_untrained" else [0]):
+            base = _label(m, _method_pt(cfg, m, pt, pts), pts)
+            for n in counts:
+                s = summary.get(base if n == counts[0] else f"{base}@{n}demos")
+                if s is None:
+                    continue
+                lo, hi = s["ci"]["mean_success"]
+                if lo == hi:
+                    lo, hi = s["ci_pooled_wilson"]
+                out.setdefault(base, {})[n or cfg.collect.demos_per_task] = (s["mean_success"], lo, hi)
     return out
 
 

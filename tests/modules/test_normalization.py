@@ -114,7 +114,8 @@ def test_bc_and_prise_encoders_are_normalised(tmp_path):
         assert any(k.endswith("state_norm.mean") for k in model.state_dict())
 
 
-def test_pretrained_checkpoint_acts_as_it_trained_after_load(tmp_path):
+@pytest.mark.parametrize("subpolicy", ["markov", "lstm"])
+def test_pretrained_checkpoint_acts_as_it_trained_after_load(tmp_path, subpolicy):
     """pretrain-skills (normalisation on by default) → checkpoint → load: the loaded model holds the demos'
     statistics, and its step-by-step acting chain gives the sequence-mode π^K / π^Z / π^A outputs of the model
     that was trained, on a demo's raw observations."""
@@ -125,6 +126,7 @@ def test_pretrained_checkpoint_acts_as_it_trained_after_load(tmp_path):
     root = write_multitask_demos(tmp_path / "demos", per_task=2)
     cfg = pretrain_skills.smoke()
     cfg.data.root, cfg.log.run_dir, cfg.segmentation_demos = str(root), str(tmp_path / "run"), 0
+    cfg.model.subpolicy = subpolicy
     pretrain_skills.main(cfg)
     model, _ = finetune_skills.load_skill_model(tmp_path / "run")
     ds = DemoDataset.open(root)
@@ -150,6 +152,8 @@ def test_pretrained_checkpoint_acts_as_it_trained_after_load(tmp_path):
             assert torch.allclose(cur[PRIOR_LOC], seq[PRIOR_LOC][:, t], atol=1e-5), t
             k = cur[keys.SKILL_INDEX]
             assert torch.allclose(cur[keys.SKILL_PARAM], seq[PRIOR_LOC][0, t, k], atol=1e-5), t
+    if subpolicy != "markov":
+        return
     # and the chain's π^A input is the normalised proprio: the same action as π^A on (s - mean) / std by hand
     z = cur[keys.SKILL_PARAM]
     s = ep.get(keys.STATE)[T - 1:T]

@@ -262,7 +262,9 @@ def test_set_keys_nested_on_modules():
 
 def test_config_validation_and_paper_defaults():
     cfg = SkillModelConfig()
-    assert (cfg.num_skills, cfg.param_dim, cfg.q_hidden, cfg.q_layers, cfg.lstm_hidden) == (10, 2, 1024, 2, 1024)
+    # the paper's sizes, except Z = 4 and the LSTM π^A, chosen on the pretraining tasks' closed loop (issue 24)
+    assert (cfg.num_skills, cfg.param_dim, cfg.q_hidden, cfg.q_layers, cfg.lstm_hidden) == (10, 8, 1024, 2, 1024)
+    assert cfg.subpolicy == "lstm"
     assert cfg.action_dim == 7
     with pytest.raises(ValueError, match="subpolicy"):
         SkillModelConfig(subpolicy="gru")

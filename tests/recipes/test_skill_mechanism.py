@@ -1,11 +1,17 @@
 """Paper A's mechanism, on real robosuite demos: the skills are used, and they match the expert's phases.
 
-A short pretraining (the cpu preset's model, a few hundred steps) on scripted demos of three tasks. With the
-default (DEPS's Markov compressed) subpolicy, q commits to skills, π^A needs z, and the segmentation agrees with
-the expert phases far better than a random segmentation with the same segment lengths. With the paper's LSTM
-subpolicy (the pre-issue default), π^A reads the phase from the proprio history and ignores z: the z ablations
-change nothing (degenerate mode (ii) of §3.5). Both directions are asserted, so the checks can be seen to fail on
-the broken model.
+A short pretraining (the cpu preset's model, a few hundred steps) on scripted demos of three tasks.
+
+* DEPS's Markov compressed subpolicy (Z = 2): q commits to skills, π^A needs z (zeroing it or giving it another
+  skill's z costs > 0.5 nats per step), and the segmentation agrees with the expert phases far better than a random
+  segmentation with the same segment lengths.
+* The default (the paper's LSTM π^A on standardised proprio, Z = 8, q's std fixed at DEPS's 1/100): q commits,
+  another skill's z hurts and the phases match. Zeroing z is not asserted: the LSTM recovers part of the phase from
+  the history, so a zero z (which is no skill's z) can cost less than 0.5 nats.
+* The broken version (the pre-issue default: LSTM, Z = 2, a learned q std): π^A reads the phase from the proprio
+  history and ignores z, the z ablations change nothing (degenerate mode (ii) of §3.5).
+
+Both directions are asserted, so the checks can be seen to fail on the broken model.
 """
 import pytest
 import torch
@@ -49,8 +55,18 @@ def _checks(seg, log_k):
 
 def test_markov_subpolicy_uses_skills_that_match_the_phases(demos, tmp_path):
     torch.manual_seed(0)
-    seg = _pretrain(demos, tmp_path / "markov")
+    seg = _pretrain(demos, tmp_path / "markov", subpolicy="markov", param_dim=2)
     checks = _checks(seg, seg["mechanism"]["log_k"])
+    assert all(checks.values()), (checks, seg["mechanism"], seg["vs_phases"])
+
+
+def test_default_lstm_subpolicy_uses_skills_that_match_the_phases(demos, tmp_path):
+    torch.manual_seed(0)
+    seg = _pretrain(demos, tmp_path / "default")
+    model = pretrain_skills.cpu().model
+    assert (model.subpolicy, model.param_dim, model.q_scale) == ("lstm", 8, "fixed")  # the default is what is tested
+    checks = _checks(seg, seg["mechanism"]["log_k"])
+    checks.pop("zeroing z hurts")
     assert all(checks.values()), (checks, seg["mechanism"], seg["vs_phases"])
 
 
@@ -61,6 +77,6 @@ def test_lstm_subpolicy_fails_the_mechanism_checks(demos, tmp_path):
     log K on the 48 demos of the old cpu preset) and its argmax segmentation beats a random one on NMI, so at this
     size only the z ablations tell the degenerate model apart; the test asserts exactly that."""
     torch.manual_seed(0)
-    seg = _pretrain(demos, tmp_path / "lstm", subpolicy="lstm", subpolicy_mlp=(128,), q_scale="learned")
+    seg = _pretrain(demos, tmp_path / "lstm", subpolicy="lstm", subpolicy_mlp=(128,), q_scale="learned", param_dim=2)
     checks = _checks(seg, seg["mechanism"]["log_k"])
     assert not checks["zeroing z hurts"] and not checks["another skill's z hurts"], (checks, seg["mechanism"])

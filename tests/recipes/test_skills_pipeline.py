@@ -95,7 +95,7 @@ def test_config_validation():
         S.SkillsPipelineConfig(methods=["diffusion"])
     with pytest.raises(ValueError, match="not a pretrain checkpoint"):
         S.SkillsPipelineConfig(pretrain_epochs=[3])  # epochs 20, checkpoint_every 5
-    cfg = make_config("skills-pipeline", "cpu", ["seeds=[1,2]", "collect.demos_per_task=3"])
+    cfg = make_config("skills-pipeline", "cpu", ["seeds=[1,2]", "collect.demos_per_task=3", "collect.heldout_demos=2"])
     assert cfg.seeds == [1, 2] and cfg.collect.demos_per_task == 3
     assert cfg.skill_model.object_state_dim == 23 and cfg.collect.object_state_layout == "slots"
 

@@ -59,6 +59,8 @@ def test_compressed_input_from_a_pretrained_skill_model(tmp_path):
     pre.data.root = str(tmp_path / "demos")
     pre.log.run_dir = str(tmp_path / "skills")
     pre.optim.epochs, pre.segmentation_demos = 1, 0
+    pre.model.subpolicy, pre.model.param_dim = "markov", 2  # 'compressed' is the Markov subpolicy's c
+    pre.model.__post_init__()
     P.main(pre)
     cfg = _cfg(tmp_path, inputs=["compressed", "compressed_z"], skill_model=str(tmp_path / "skills"))
     out = TP.main(cfg)

@@ -97,6 +97,49 @@ def plot_success_curve(
         plt.close(fig)
 
 
+def plot_demo_curve(
+    curves: Mapping[str, Mapping[int, Sequence[float]]],
+    path: str | os.PathLike,
+    *,
+    title: str = "Held-out tasks: success vs finetuning demos",
+) -> Path:
+    """The demo-count curve: success against the number of finetuning demos per task, one line per method, with
+    its 95 % interval as error bars.
+
+    Args:
+        curves: ``{method: {demos: (mean, low, high)}}``.
+        path: the PNG to write.
+
+    Returns:
+        The written path.
+    """
+    if not curves:
+        raise ValueError("plot_demo_curve: nothing to plot (no methods)")
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for i, (m, curve) in enumerate(curves.items()):
+        ns = sorted(curve)
+        mean = np.array([curve[n][0] for n in ns], dtype=float)
+        lo = np.array([curve[n][1] for n in ns], dtype=float)
+        hi = np.array([curve[n][2] for n in ns], dtype=float)
+        x = np.array(ns, dtype=float) * (1 + 0.03 * (i - (len(curves) - 1) / 2))  # side by side on the log axis
+        ax.errorbar(x, mean, yerr=[np.clip(mean - lo, 0, None), np.clip(hi - mean, 0, None)], marker="o", ms=3,
+                    capsize=2, label=m)
+    ax.set_xscale("log")
+    all_ns = sorted({n for c in curves.values() for n in c})
+    ax.set_xticks(all_ns, [str(n) for n in all_ns])
+    ax.set_xlabel("finetuning demos per held-out task")
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    try:
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
 def plot_skill_segmentation(
     sequences: Sequence[Sequence[int]],
     path: str | os.PathLike,

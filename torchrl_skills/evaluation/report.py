@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["compare_to_reference", "format_comparison", "format_acting", "table_summaries", "paired_tests", "format_table1",
-           "results_markdown", "acting_study_summary", "format_acting_study", "plot_acting_study"]
+           "format_demo_curve", "results_markdown", "acting_study_summary", "format_acting_study", "plot_acting_study"]
 
 
 def _task_table(table, method: str, task: str):
@@ -124,10 +124,15 @@ def format_acting(report: dict) -> str:
                     f"  {name:<8} q path: arm MSE {d['q_arm_mse']:.4f}, gripper agreement {d['q_gripper_agreement']:.3f}; "
                     f"prior path: arm MSE {d['prior_arm_mse']:.4f}, gripper {d['prior_gripper_agreement']:.3f} "
                     f"(always-open {d['gripper_open_fraction']:.3f})")
+                c = d.get("c_saturated")
+                if c is None or (isinstance(c, float) and math.isnan(c)):  # the LSTM π^A has no compressed state c
+                    use = "(LSTM pi^A: no compressed c)"
+                else:
+                    use = (f"|c| > 0.99 on {100 * d['c_saturated']:.1f} % of entries, c std within q segments "
+                           f"{d['c_segment_std']:.3f}")
                 lines.append(
-                    f"  {'':<8} pi^A's use of the state: |c| > 0.99 on {100 * d['c_saturated']:.1f} % of entries, c std "
-                    f"within q segments {d['c_segment_std']:.3f}, action std within segments {d['action_segment_std']:.3f} "
-                    f"(demos {d['demo_action_segment_std']:.3f})")
+                    f"  {'':<8} pi^A's use of the state: {use}, action std within segments "
+                    f"{d['action_segment_std']:.3f} (demos {d['demo_action_segment_std']:.3f})")
             else:
                 lines.append(f"  {name:<8} arm MSE {d['arm_mse']:.4f}, gripper agreement {d.get('gripper_agreement', math.nan):.3f}")
     if "state_use" in report:
@@ -221,6 +226,22 @@ def _degenerate(pair) -> bool:
     return lo is not None and hi is not None and not math.isnan(lo) and lo == hi
 
 
+def format_demo_curve(curve: dict) -> str:
+    """The demo-count curve as text: one row per method, one column per N (``mean [low, high]``).
+
+    Examples:
+        >>> print(format_demo_curve({"bc": {1: (0.1, 0.0, 0.2), 10: (0.5, 0.4, 0.6)}}))
+        method  N=1                N=10
+        bc      0.10 [0.00, 0.20]  0.50 [0.40, 0.60]
+    """
+    ns = sorted({n for c in curve.values() for n in c})
+    rows = [["method"] + [f"N={n}" for n in ns]]
+    for m, c in curve.items():
+        rows.append([m] + [f"{c[n][0]:.2f} {_ci(c[n][1:])}" if n in c else "-" for n in ns])
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(x.ljust(w) for x, w in zip(r, widths)).rstrip() for r in rows)
+
+
 def format_table1(table, summary: dict, paired: dict | None = None) -> str:
     """Plain-text Table 1: per-task success, mean with its 95 % interval, T-CV, S-CV; then the paired tests.
 
@@ -255,7 +276,7 @@ def format_table1(table, summary: dict, paired: dict | None = None) -> str:
 def results_markdown(table, summary: dict, paired: dict, *, train_tasks, heldout_tasks, seeds, num_rollouts: int,
                      seg: dict | None = None, acting: dict | None = None, collected: dict | None = None,
                      timings: dict | None = None, spent: dict | None = None, comparison: dict | None = None,
-                     missing=(), num_cells: int = 0) -> str:
+                     missing=(), num_cells: int = 0, demo_curve: dict | None = None) -> str:
     """The results markdown of a Table-1 run: the table with its tests, acting in distribution, the segmentation of
     the demos, the demos' provenance, timings, the comparison with a reference run and the cells not finished.
 
@@ -269,7 +290,8 @@ def results_markdown(table, summary: dict, paired: dict, *, train_tasks, heldout
         seg (dict): the segmentation report; acting (dict): :func:`format_acting`'s input; collected (dict): the demos'
             root, content hash and package versions; timings / spent (dict): seconds per stage of this invocation /
             over all of them; comparison (dict): :func:`compare_to_reference` with ``"text"`` and ``"reference"``;
-            missing: the cells not finished, of ``num_cells``.
+            missing: the cells not finished, of ``num_cells``; demo_curve (dict): ``{method: {N: (mean, low,
+            high)}}``, the demo-count curve (:func:`format_demo_curve`).
     """
     collected = collected or {}
     held = ", ".join(_short(t) for t in heldout_tasks)
@@ -286,6 +308,11 @@ def results_markdown(table, summary: dict, paired: dict, *, train_tasks, heldout
         "(ddof 1). Intervals: percentile bootstrap (seeds within task, rollouts within cell); W: the pooled Wilson "
         "interval, for a row whose rollouts all have the same outcome.", "",
     ]
+    if demo_curve:
+        lines += ["## Demo-count curve (held-out tasks)", "",
+                  "Mean success over tasks, seeds and evaluated epochs, finetuned on the first N demos of each held-out "
+                  "task (95 % interval as in the table; paired tests at each N above):", "",
+                  "```", format_demo_curve(demo_curve), "```", "", "![demo-count curve](demo_curve.png)", ""]
     if acting:
         lines += ["## Acting in distribution (pretrained, no finetuning)", "",
                   "Closed loop on pretraining tasks (the same initial states for both methods; pooled over the "

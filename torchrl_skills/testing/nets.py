@@ -22,7 +22,8 @@ def tiny_skill_config(**overrides):
     """A :class:`~torchrl_skills.modules.skills.SkillModelConfig` small enough for unit tests.
 
     One 16×16 camera with the small conv encoder, 9-d proprio, a learned embedding of 3 task ids, K = 4,
-    Z = 2, widths of 16.
+    Z = 2, widths of 16, DEPS's Markov π^A (the variant with a compressed state c that many tests inspect; pass
+    ``subpolicy="lstm"`` for the library's default).
 
     Examples:
         >>> tiny_skill_config(num_skills=3).num_skills
@@ -34,6 +35,7 @@ def tiny_skill_config(**overrides):
         num_skills=4, param_dim=2, image_keys=(keys.IMAGE,), camera="conv", camera_dim=8, state_dim=9,
         num_tasks=3, task_embed_dim=4, q_hidden=16, q_layers=1, q_head_hidden=(16,), prior_hidden=16,
         prior_layers=1, prior_head_hidden=(16,), lstm_hidden=16, subpolicy_mlp=(16,), n_components=2,
+        subpolicy="markov",
     )
     kw.update(overrides)
     return SkillModelConfig(**kw)

@@ -10,12 +10,15 @@ __all__ = ["SkillModelConfig"]
 
 @dataclasses.dataclass
 class SkillModelConfig:
-    """Sizes and variants of the skill model. Defaults are the paper's (Appendix C.1) / DEPS values."""
+    """Sizes and variants of the skill model. Defaults are the paper's (Appendix C.1) / DEPS values, except two
+    chosen on the pretraining tasks' closed-loop success (docs/results-skills.md): the LSTM π^A of the paper's text
+    (DEPS's code has the Markov one) and Z = 8 (paper: 2)."""
 
     num_skills: int = 10
     """K, number of discrete skills (paper/DEPS: 10)."""
-    param_dim: int = 2
-    """Z, size of each skill's continuous parameter (paper/DEPS: 2)."""
+    param_dim: int = 8
+    """Z, size of each skill's continuous parameter. 8 (chosen on the pretraining tasks' closed-loop success,
+    docs/results-skills.md "Acting in distribution"; paper/DEPS: 2)."""
     n_param_sets: int = 1
     """Parameter sets per (skill, episode) in q; >1 splits each episode into that many contiguous chunks."""
     image_keys: tuple = (keys.IMAGE, keys.WRIST_IMAGE)
@@ -65,8 +68,10 @@ class SkillModelConfig:
     prior_task_after_rnn: bool = True
     """π^K/π^Z: the task embedding skips the GRU and joins its output before the head (DEPS); False feeds it to
     the GRU with the rest of the feature."""
-    subpolicy: str = "markov"
-    """π^A variant: "markov" (DEPS: c = tanh(W(z)·[s; 1]), head over [c; z]) or "lstm" (the paper's text)."""
+    subpolicy: str = "lstm"
+    """π^A variant: "lstm" (the paper's text: an LSTM over the proprio, head over [h; z]; the default, chosen on the
+    pretraining tasks' closed-loop success) or "markov" (DEPS's code: c = tanh(W(z)·[s; 1]), head over [c; z],
+    which cannot act here: docs/results-skills.md "Acting in distribution")."""
     subpolicy_key: object = keys.STATE
     """The compressed observation π^A reads (proprio only)."""
     subpolicy_state_dim: int = 9
