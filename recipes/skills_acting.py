@@ -198,6 +198,8 @@ CPU30_VARIANTS = [
     "lstm_z4_k10: model.subpolicy=lstm, model.param_dim=4, model.num_skills=10",
     "lstm_z4_sampled: model.subpolicy=lstm, model.param_dim=4, deterministic=false",
     "lstm_z4_refcode: model.subpolicy=lstm, model.param_dim=4, action=sample",
+    # a deviation from the paper's information constraint (π^A sees the object state), for the diagnosis only
+    "lstm_z8_cue: model.subpolicy=lstm, model.param_dim=8, model.subpolicy_object_cue=true",
 ]
 
 

@@ -336,3 +336,40 @@ def test_memoryless_priors_read_only_the_current_step_and_act_as_they_train():
         assert ("next", *HIDDEN_PI_K) not in cur.keys(True)
     actor = make_skill_actor(model, deterministic=True)
     assert actor(td[:, 0].clone())[keys.ACTION].shape == (2, 7)
+
+
+def test_object_cue_is_an_opt_in_deviation_that_reads_the_object_state():
+    """subpolicy_object_cue (off by default, a deviation from the paper): the LSTM π^A then reads the object
+    state, and its step-by-step acting equals its sequence mode; without it π^A does not see the object."""
+    plain = _model(subpolicy="lstm", object_state_dim=5)
+    cued = _model(subpolicy="lstm", object_state_dim=5, subpolicy_object_cue=True)
+    assert keys.OBJECT_STATE not in plain.pi_a.in_keys and keys.OBJECT_STATE in cued.pi_a.in_keys
+    td = tiny_skill_batch(2, 5, config=cued.config)
+    z = torch.randn(2, 5, cued.config.param_dim)
+    moved = td.clone()
+    moved[keys.OBJECT_STATE] = moved[keys.OBJECT_STATE] + 1.0
+
+    def loc(model, batch):
+        batch = batch.clone()
+        batch[keys.SKILL_PARAM] = z
+        with set_recurrent_mode(True):
+            model.pi_a(batch)
+        return batch[ACTION_LOC]
+
+    assert torch.equal(loc(plain, td), loc(plain, moved))
+    seq = loc(cued, td)
+    assert not torch.allclose(seq, loc(cued, moved))
+    # step mode, carrying the LSTM state, gives the sequence-mode outputs
+    state = None
+    for t in range(5):
+        step = TensorDict({keys.STATE: td[keys.STATE][:, t], keys.OBJECT_STATE: td[keys.OBJECT_STATE][:, t],
+                           keys.SKILL_PARAM: z[:, t], keys.IS_INIT: torch.full((2, 1), t == 0)}, [2])
+        if state is not None:
+            step[keys.RECURRENT_STATE] = state
+        out = cued.pi_a(step)
+        assert torch.allclose(out[ACTION_LOC], seq[:, t], atol=1e-5), t
+        state = out["next", keys.RECURRENT_STATE]
+    with pytest.raises(ValueError, match="subpolicy_object_cue needs subpolicy='lstm' and object_state_dim > 0"):
+        tiny_skill_config(subpolicy="markov", object_state_dim=5, subpolicy_object_cue=True)
+    with pytest.raises(ValueError, match="object_state_dim=0"):
+        tiny_skill_config(subpolicy="lstm", subpolicy_object_cue=True)

@@ -76,6 +76,11 @@ class SkillModelConfig:
     """The compressed observation π^A reads (proprio only)."""
     subpolicy_state_dim: int = 9
     """Size of the compressed observation."""
+    subpolicy_object_cue: bool = False
+    """**A deviation from the paper's information constraint** (off by default): the LSTM π^A also reads the
+    object state (``object_state_dim`` dims, standardised like the proprio), so it can see where the object is
+    when it reaches and grasps. For the diagnosis of docs/results-skills.md ("Acting in distribution"); results
+    with it must be labelled as such."""
     lstm_hidden: int = 1024
     """π^A LSTM width (paper: one layer of 1024)."""
     markov_dim: int = 1
@@ -123,6 +128,10 @@ class SkillModelConfig:
             raise ValueError(f"SkillModelConfig.norm must be 'batch' or 'group', got {self.norm!r}.")
         if self.subpolicy not in ("lstm", "markov"):
             raise ValueError(f"SkillModelConfig.subpolicy must be 'lstm' or 'markov', got {self.subpolicy!r}.")
+        if self.subpolicy_object_cue and (self.subpolicy != "lstm" or self.object_state_dim < 1):
+            raise ValueError(f"SkillModelConfig.subpolicy_object_cue needs subpolicy='lstm' and object_state_dim > 0 "
+                             f"(got subpolicy={self.subpolicy!r}, object_state_dim={self.object_state_dim}): the cue "
+                             "is the object state, read by the LSTM π^A")
         if self.q_scale not in ("fixed", "learned"):
             raise ValueError(f"SkillModelConfig.q_scale must be 'fixed' or 'learned', got {self.q_scale!r}.")
         if self.markov_head_input not in ("c_z", "c"):

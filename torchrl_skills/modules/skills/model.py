@@ -117,7 +117,7 @@ def make_skill_model(cfg: SkillModelConfig | None = None) -> SkillModel:
         markov_w_hidden=cfg.markov_w_hidden, markov_head_input=cfg.markov_head_input,
         compression_hidden=cfg.compression_hidden, mlp_hidden=cfg.subpolicy_mlp, tanh_loc=cfg.action_tanh_loc,
         arm_dim=cfg.arm_dim, n_components=cfg.n_components, gripper=cfg.gripper, min_scale=cfg.action_min_scale,
-        normalize_state=cfg.normalize_inputs,
+        normalize_state=cfg.normalize_inputs, cue_dim=cfg.object_state_dim if cfg.subpolicy_object_cue else 0,
     )).set_keys(state=cfg.subpolicy_key)
     return SkillModel(encoder, q, pi_k, pi_z, pi_a, cfg)
 

@@ -427,6 +427,7 @@ class SubpolicyModule(_KeyedModule):
         state: object = keys.STATE
         param: object = keys.SKILL_PARAM
         index: object = keys.SKILL_INDEX
+        cue: object = keys.OBJECT_STATE
         is_init: object = keys.IS_INIT
         hidden_h: object = HIDDEN_PI_A_H
         hidden_c: object = HIDDEN_PI_A_C
@@ -445,6 +446,8 @@ class SubpolicyModule(_KeyedModule):
         self.in_keys = [k.state, k.param]
         if self.net.skill_embed is not None:
             self.in_keys.append(k.index)
+        if self.net.cue_dim:
+            self.in_keys.append(k.cue)
         self.out_keys = [k.logits, k.loc, k.scale]
         if self.net.head.gripper:
             self.out_keys.append(k.gripper_logits)
@@ -453,6 +456,8 @@ class SubpolicyModule(_KeyedModule):
             self.out_keys += [_next(k.hidden_h), _next(k.hidden_c)]
         if self.net.state_norm is not None:
             self.net.state_norm.key = k.state
+        if self.net.cue_norm is not None:
+            self.net.cue_norm.key = k.cue
 
     def hidden_specs(self) -> dict:
         if not self.net.recurrent:
@@ -482,9 +487,10 @@ class SubpolicyModule(_KeyedModule):
         state = self._get(tensordict, "state")
         z = self._get(tensordict, "param").to(state.dtype)
         skill = self._get(tensordict, "index") if self.net.skill_embed is not None else None
+        cue = self._get(tensordict, "cue").to(state.dtype) if self.net.cue_dim else None
         if _is_sequence_mode() or not self.net.recurrent:
             # whole sequences (or the Markov variant, which has no state): one call
-            head, _ = self.net(state, z, skill)
+            head, _ = self.net(state, z, skill, cue=cue)
             self._write(tensordict, head)
             return tensordict
         batch = state.shape[:-1]
@@ -494,7 +500,8 @@ class SubpolicyModule(_KeyedModule):
         per_skill = z.ndim == state.ndim + 1
         z_t = z.unsqueeze(-3 if per_skill else -2)
         s_t = None if skill is None else skill.unsqueeze(-2 if per_skill else -1)
-        head, (hn, cn) = self.net(state.unsqueeze(-2), z_t, s_t, (h, c))
+        head, (hn, cn) = self.net(state.unsqueeze(-2), z_t, s_t, (h, c),
+                                  cue=None if cue is None else cue.unsqueeze(-2))
         self._write(tensordict, [None if t is None else t.squeeze(len(batch)) for t in head])
         tensordict.set(_next(k.hidden_h), hn)
         tensordict.set(_next(k.hidden_c), cn)

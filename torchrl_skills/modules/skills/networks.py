@@ -459,6 +459,9 @@ class Subpolicy(nn.Module):
         normalize_state (bool): standardise the compressed observation per dimension first (an
             :class:`~torchrl_skills.modules.normalization.InputNormalizer`, fitted from the training demos; raw
             robosuite proprio saturates the Markov compression's tanh).
+        cue_dim (int): if > 0 (LSTM variant only), π^A also reads a ``cue [*B, T, cue_dim]`` (the object state)
+            concatenated to the proprio, standardised the same way: a **deviation** from the paper's information
+            constraint, for the diagnosis of docs/results-skills.md; 0 = the paper's π^A.
 
     Forward:
         ``state [*B, T, S]``, ``z [*B, T, Z]`` or ``[*B, T, K, Z]`` (one z per skill, e.g. to marginalise k),
@@ -498,10 +501,16 @@ class Subpolicy(nn.Module):
         gripper: bool = True,
         min_scale: float = 1e-4,
         normalize_state: bool = False,
+        cue_dim: int = 0,
     ) -> None:
         super().__init__()
         if variant not in ("lstm", "markov"):
             raise ValueError(f"Subpolicy: variant must be 'lstm' or 'markov', got {variant!r}.")
+        if cue_dim and variant != "lstm":
+            raise ValueError(f"Subpolicy: a cue (cue_dim={cue_dim}) needs variant='lstm'; the Markov variant's "
+                             "compression reads the proprio only")
+        self.cue_dim = int(cue_dim)
+        self.cue_norm = InputNormalizer(cue_dim) if cue_dim and normalize_state else None
         if markov_head_input not in ("c_z", "c"):
             raise ValueError(f"Subpolicy: markov_head_input must be 'c_z' or 'c', got {markov_head_input!r}.")
         self.variant, self.state_dim, self.param_dim = variant, state_dim, param_dim
@@ -510,7 +519,7 @@ class Subpolicy(nn.Module):
         self.skill_embed = nn.Embedding(num_skills, skill_embed_dim) if skill_embed_dim > 0 else None
         self.compression = None
         if variant == "lstm":
-            self.lstm = nn.LSTM(state_dim, lstm_hidden, 1, batch_first=True)
+            self.lstm = nn.LSTM(state_dim + self.cue_dim, lstm_hidden, 1, batch_first=True)
             self.hidden_shape = (1, lstm_hidden)
             head_in = lstm_hidden + param_dim + skill_embed_dim
         else:
@@ -550,15 +559,21 @@ class Subpolicy(nn.Module):
     def _normalized(self, state: torch.Tensor) -> torch.Tensor:
         return self.state_norm(state) if self.state_norm is not None else state
 
-    def forward(self, state: torch.Tensor, z: torch.Tensor, skill: torch.Tensor | None = None, hidden=None):
+    def forward(self, state: torch.Tensor, z: torch.Tensor, skill: torch.Tensor | None = None, hidden=None,
+                cue: torch.Tensor | None = None):
         per_skill = z.ndim == state.ndim + 1
         new_hidden = None
+        if self.cue_dim and cue is None:
+            raise ValueError(f"Subpolicy: built with cue_dim={self.cue_dim} but called without a cue")
         if self.variant == "lstm":
-            lead, (T, S) = state.shape[:-2], state.shape[-2:]
+            x = self._normalized(state)
+            if self.cue_dim:
+                x = torch.cat([x, self.cue_norm(cue) if self.cue_norm is not None else cue.to(x.dtype)], -1)
+            lead, (T, S) = x.shape[:-2], x.shape[-2:]
             h0 = None
             if hidden is not None:
                 h0 = tuple(t.reshape(-1, *self.hidden_shape).transpose(0, 1).contiguous() for t in hidden)
-            out, (hn, cn) = self.lstm(self._normalized(state).reshape(-1, T, S), h0)
+            out, (hn, cn) = self.lstm(x.reshape(-1, T, S), h0)
             out = out.reshape(*lead, T, out.shape[-1])
             new_hidden = tuple(t.transpose(0, 1).reshape(*lead, *self.hidden_shape) for t in (hn, cn))
             if per_skill:
