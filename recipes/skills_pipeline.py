@@ -566,10 +566,24 @@ def _optim(o: OptimConfig, seed: int) -> OptimConfig:
 
 
 def _method_pt(cfg: SkillsPipelineConfig, method: str, pt: int, pts: list[int]) -> int:
-    """The pretraining epoch ``method`` finetunes from at pretraining size ``pt`` (PRISE's own, with
-    prise_pretrain_epochs)."""
-    if method == "prise" and cfg.prise_pretrain_epochs:
+    """The pretraining epoch ``method`` finetunes from at pretraining size ``pt``: PRISE's own with
+    prise_pretrain_epochs, and its last checkpoint (``prise_pretrain.epochs``) when no pretrain_epochs are given
+    (the last checkpoint of every method); ``pt`` otherwise.
+
+    Examples:
+        >>> cfg = cpu()  # skills and BC pretrain 200 epochs, PRISE 40
+        >>> _method_pt(cfg, "skills", 200, [200]), _method_pt(cfg, "prise", 200, [200])
+        (200, 40)
+        >>> t1 = table1()
+        >>> [_method_pt(t1, "prise", pt, [50, 200]) for pt in (50, 200)]
+        [10, 40]
+    """
+    if method != "prise":
+        return pt
+    if cfg.prise_pretrain_epochs:
         return cfg.prise_pretrain_epochs[pts.index(pt)]
+    if not cfg.pretrain_epochs:
+        return cfg.prise_pretrain.epochs
     return pt
 
 

@@ -1,13 +1,15 @@
 """Paper B's distribution-shift study for one shift: pretrain per magnitude, adapt by BC, evaluate, plot.
 
 ``torchrl-skills study-shift --preset cpu shift=camera`` sweeps one shift (``task``, ``camera``, ``color``,
-``noise``, ``morphology``) over its magnitudes. Per (magnitude, objective) it pretrains a FitVid encoder on that
-magnitude's videos; per (adaptation mode, number of demos) it trains ``num_seeds`` BC policies on the target's
-demos, keeps the ``keep_seeds`` with the lowest held-out action MSE and evaluates them in the target env. The
-oracle-state and random-CNN references are run once per demo count. Results go to
-``<run_dir>/<shift>/``: ``cells/*.json`` (one per finished cell, written atomically: a rerun skips them),
-``results.csv`` (one row per cell), ``summary.csv`` (pooled over demo counts, Figure 4's aggregation) and
-``figure.png`` (success vs magnitude, frozen vs LP-FT, reference lines). See ``docs/study-shift.md``.
+``noise``, ``morphology``) over its magnitudes. Per (magnitude, objective, encoder seed of ``pretrain.seeds``)
+it pretrains a FitVid encoder on that magnitude's videos, measures it (KL per frame, active dims, frozen probe)
+and gates it against random inits; per (adaptation mode, number of demos) it trains ``num_seeds`` BC policies on
+the target's demos, keeps the ``keep_seeds`` with the lowest held-out action MSE and evaluates them in the target
+env. The references (oracle state once, the random CNN frozen and a CNN trained from scratch once per encoder
+seed) run per demo count. Results go to ``<run_dir>/<shift>/``: ``cells/*.json`` (one per finished cell, written
+atomically: a rerun skips them), ``encoders.csv``, ``results.csv`` (one row per cell), ``summary.csv`` (the
+encoder as the unit, per demo count and pooled, Figure 4's aggregation), ``verdicts.csv`` (the T1-T3 contrasts)
+and ``figure.png`` (success vs magnitude, frozen vs LP-FT, reference lines). See ``docs/study-shift.md``.
 
 Reference:
     Zhao, Karamcheti, Kollar, Finn, Liang, "What Makes Representation Learning from Videos Hard for

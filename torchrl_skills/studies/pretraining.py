@@ -1,4 +1,4 @@
-"""Encoder pretraining for the study: one FitVid encoder per (shift magnitude, objective), resumable."""
+"""Encoder pretraining for the study: one FitVid encoder per (shift magnitude, objective, encoder seed), resumable."""
 from __future__ import annotations
 
 import logging
