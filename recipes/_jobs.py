@@ -61,7 +61,7 @@ def run_jobs(jobs: Iterable[tuple[str, object]], workers: int = 1, *, epoch_line
             yield i, out, time.time() - t0
         return
     import multiprocessing as mp
-    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     ctx = mp.get_context("spawn")  # no fork of a process holding MuJoCo / GL / torch threads
     level = logging.getLogger("torchrl_skills").getEffectiveLevel()
@@ -70,7 +70,7 @@ def run_jobs(jobs: Iterable[tuple[str, object]], workers: int = 1, *, epoch_line
         futures = {pool.submit(_call, job, cfg, epoch_lines): i for i, (job, cfg) in enumerate(jobs)}
         pending = set(futures)
         while pending:
-            done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)  # each result as it comes: per-cell progress
             for fut in done:
                 i = futures[fut]
                 try:

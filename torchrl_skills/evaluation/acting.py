@@ -45,6 +45,13 @@ __all__ = ["segment_pooled_std", "skill_acting_diagnostics", "bc_acting_diagnost
 log = logging.getLogger(__name__)
 
 
+def valid_mask(td: TensorDictBase) -> torch.Tensor:
+    """The ``[B, T]`` bool mask of a batch of padded episodes (``keys.MASK``; all valid when absent)."""
+    B, T = td.batch_size
+    mask = td.get(keys.MASK, None)
+    return torch.ones(B, T, dtype=torch.bool) if mask is None else mask.reshape(B, T).bool()
+
+
 def _segment_sums(x: torch.Tensor, seg: torch.Tensor, mask: torch.Tensor) -> tuple[float, float]:
     """(Σ squared deviations from each segment's mean, Σ segment lengths) over the valid steps, summed over dims /
     averaged over dims. ``x [B, T, D]``, ``seg [B, T]`` (a label whose runs are the segments), ``mask [B, T]``."""
@@ -165,8 +172,7 @@ def skill_acting_diagnostics(model, batches: Iterable[TensorDictBase], *, satura
         for batch in batches:
             td = batch.copy()
             B, T = td.batch_size
-            mask = td.get(keys.MASK, None)
-            mask = torch.ones(B, T, dtype=torch.bool) if mask is None else mask.reshape(B, T).bool()
+            mask = valid_mask(td)
             n = float(mask.sum())
             with set_recurrent_mode(True):
                 model.encoder(td)
@@ -222,8 +228,7 @@ def bc_acting_diagnostics(actor, batches: Iterable[TensorDictBase], *, arm_dim: 
         for batch in batches:
             td = batch.copy()
             B, T = td.batch_size
-            mask = td.get(keys.MASK, None)
-            mask = torch.ones(B, T, dtype=torch.bool) if mask is None else mask.reshape(B, T).bool()
+            mask = valid_mask(td)
             with set_recurrent_mode(True):
                 mode = actor.get_dist(td).deterministic_sample
             _action_scores(sums, "bc", mode, td.get(keys.ACTION), mask, arm_dim, gripper)

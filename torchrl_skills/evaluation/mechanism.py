@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 
 from torchrl_skills import keys
+from torchrl_skills.evaluation.acting import valid_mask
 from torchrl_skills.modules.heads import GMMGripperDistribution
 
 __all__ = ["skill_mechanism"]
@@ -79,8 +80,7 @@ def skill_mechanism(model, batches: Iterable[TensorDictBase], *, seed: int = 0) 
         for batch in batches:
             td = batch.copy()
             B, T = td.batch_size
-            mask = td.get(keys.MASK, None)
-            mask = torch.ones(B, T, dtype=torch.bool) if mask is None else mask.reshape(B, T).bool()
+            mask = valid_mask(td)
             with set_recurrent_mode(True):
                 model.encoder(td)
                 model.q(td)

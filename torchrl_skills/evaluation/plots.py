@@ -46,6 +46,18 @@ def _save(fig, path) -> Path:
     return path
 
 
+def _finish_success_axes(plt, fig, ax, path, title: str) -> Path:
+    """A success-rate axes' limits, title, grid and legend; saves the figure to ``path`` and closes it."""
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    try:
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
 def plot_success_curve(
     results: ResultsTable | Mapping[str, Mapping[int, Mapping[int, float]]],
     path: str | os.PathLike,
@@ -87,14 +99,7 @@ def plot_success_curve(
         ax.fill_between(epochs, np.clip(means - stds, 0, 1), np.clip(means + stds, 0, 1), alpha=0.2)
     ax.set_xlabel("finetuning epoch")
     ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    try:
-        return _save(fig, path)
-    finally:
-        plt.close(fig)
+    return _finish_success_axes(plt, fig, ax, path, title)
 
 
 def plot_demo_curve(
@@ -130,14 +135,7 @@ def plot_demo_curve(
     ax.set_xticks(all_ns, [str(n) for n in all_ns])
     ax.set_xlabel("finetuning demos per held-out task")
     ax.set_ylabel("success rate (95% CI)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    try:
-        return _save(fig, path)
-    finally:
-        plt.close(fig)
+    return _finish_success_axes(plt, fig, ax, path, title)
 
 
 def plot_skill_segmentation(
