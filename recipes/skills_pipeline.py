@@ -716,18 +716,22 @@ def main(cfg: SkillsPipelineConfig) -> dict:
             )))
         keys_.append((seed, task, method, pt, label, n))
     # one line per cell (below); the epochs go to the log file
+    done: dict = {}  # cells come back as they finish; the table keeps the cells' order (a rerun writes the same files)
     for j, out, seconds in run_jobs(jobs, cfg.workers, epoch_lines=False,
                                     names=[f"cell {k[4]}/{_short(k[1])}/seed{k[0]}" for k in keys_]):
         seed, task, method, pt, label, n = keys_[j]
-        if n == main_n:
-            finetune_out[(seed, task, method, pt)] = out
         spent.add("finetune_eval_s", seconds)
         cell = ResultsTable.from_csv(out["results_csv"])
-        table.extend(cell)
+        done[j] = (out, cell)
         last = max(cell.records, key=lambda r: r.epoch) if len(cell) else None
         if last is not None:
-            log.info("  cell %d/%d  %-18s %-32s seed %d: success %.2f (%d rollouts) after epoch %d", j + 1, len(jobs),
-                     label, _short(task), seed, last.success, last.num_rollouts, last.epoch)
+            log.info("  cell %d/%d (%d done)  %-18s %-32s seed %d: success %.2f (%d rollouts) after epoch %d", j + 1,
+                     len(jobs), len(done), label, _short(task), seed, last.success, last.num_rollouts, last.epoch)
+    for j in sorted(done):
+        seed, task, method, pt, label, n = keys_[j]
+        if n == main_n:
+            finetune_out[(seed, task, method, pt)] = done[j][0]
+        table.extend(done[j][1])
     timings["finetune_eval_s"] = round(time.time() - t0, 1)
     table.to_csv(run / "results.csv")
 

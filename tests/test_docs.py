@@ -54,7 +54,7 @@ SLOW = {
 }
 #: blocks that cannot run in a test, and why
 SKIP = {
-    "prise.md:45": "needs a finetune-prise checkpoint (the recipe itself is tested in tests/recipes/test_prise_recipes.py)",
+    "prise.md:88": "needs a finetune-prise checkpoint (the recipe itself is tested in tests/recipes/test_prise_recipes.py)",
 }
 
 
