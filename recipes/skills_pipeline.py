@@ -681,12 +681,14 @@ def main(cfg: SkillsPipelineConfig) -> dict:
              for pt in (pts if m != "bc_untrained" else [0])]
     log.info("skills-pipeline stage 3/4: %d finetuning cells (%d seeds x %d tasks), %d rollouts per evaluation",
              len(cells), len(cfg.seeds), len(held), cfg.eval.num_rollouts)
-    missing, jobs, keys_ = [], [], []
+    missing, jobs, keys_, main_labels = [], [], [], set()
     for seed, task, method, pt, n in cells:
         pt = _method_pt(cfg, method, pt, pts)
         pseed = seed if cfg.pretrain_per_seed else pre_seeds[0]
         ev = _eval_cfg(cfg, task, _dataset_name(task, names), ds_all)
         label = _label(method, pt, pts) + ("" if n == main_n else f"@{n}demos")
+        if n == main_n:
+            main_labels.add(label)
         top = "finetune" if n == main_n else f"finetune-n{n}"
         cell_dir = run / top / method / _short(task) / (f"pt{pt}" if method != "bc_untrained" else "") / f"seed{seed}"
         if cfg.report_only:
@@ -748,7 +750,7 @@ def main(cfg: SkillsPipelineConfig) -> dict:
         log.info("skills-pipeline: against %s\n%s", cfg.compare_to, comparison["text"])
     demo_curve = _demo_curve(summary, cfg, pts, counts) if len(counts) > 1 else {}
     if len(table):
-        main_rows = ResultsTable([r for r in table.records if "demos" not in r.method.rsplit("@", 1)[-1]])
+        main_rows = ResultsTable([r for r in table.records if r.method in main_labels])
         plot_success_curve(main_rows, run / "success_curve.png", title="Held-out tasks: success vs finetuning epoch")
         if demo_curve:
             from torchrl_skills.evaluation.plots import plot_demo_curve
